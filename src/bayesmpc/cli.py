@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from bayesmpc import __version__
+from bayesmpc.experiments.calibration import CLI_HELP as CALIBRATE_HELP
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -58,15 +59,24 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 f"{kind} {name}: {info.get('n_train', summary['n_train_points'])} points, "
                 f"fit {info['fit_seconds']:.2f} s"
             )
+            if info.get("at_bounds"):
+                print(
+                    f"  warning: {kind} {name} has hyperparameters on their optimizer bounds: "
+                    f"{', '.join(info['at_bounds'])} (recorded in summary.json)",
+                    file=sys.stderr,
+                )
         print(f"wrote {out}/{kind}/ (model files and summary.json)")
     return 0
 
 
 def _cmd_closed_loop(args: argparse.Namespace) -> int:
+    from bayesmpc.experiments.calibration import apply_calibration
     from bayesmpc.experiments.closed_loop import compare_controllers
     from bayesmpc.experiments.config import load_config
 
     cfg = load_config(args.config)
+    if not args.no_calibration:
+        cfg, _ = apply_calibration(args.run, cfg)
     cl = cfg.closed_loop
     if args.days is not None:
         cl = cl.replace(days=args.days)
@@ -118,6 +128,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             )
     print(f"wrote {args.run}/metrics.json, calibration.csv, open_loop.csv and figures/")
     return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from bayesmpc.experiments.calibration import cli_main
+
+    return int(cli_main(args) or 0)
 
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
@@ -221,6 +237,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="realization seed (default 0)")
     p.add_argument("--config", default=None, help="TOML file overriding the defaults")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-calibration",
+        action="store_true",
+        help="ignore RUN/calibration.json (use closed_loop.backoff_multiplier)",
+    )
 
     p = add(
         "evaluate",
@@ -266,8 +287,45 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=int, default=2, help="LocalCluster worker processes (default 2)"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="campaign seed (default 0); must differ from the calibration seed",
+    )
     p.add_argument("--config", default=None, help="TOML file overriding the defaults")
+    p.add_argument(
+        "--no-calibration",
+        action="store_true",
+        help="ignore RUN/calibration.json (use closed_loop.backoff_multiplier)",
+    )
+    p.add_argument(
+        "--name",
+        default="campaign",
+        help="summary RUN/NAME.json and folder RUN/NAME/ (default campaign); one per experiment",
+    )
+
+    p = add("calibrate", _cmd_calibrate, CALIBRATE_HELP)
+    p.add_argument(
+        "--run", type=_existing_dir, required=True, help="run directory with trained models"
+    )
+    p.add_argument(
+        "--controllers",
+        default="smpc-gp,smpc-bnn",
+        help="comma-separated stochastic MPCs (default smpc-gp,smpc-bnn)",
+    )
+    p.add_argument(
+        "--scheduler", default=None, help="address of an existing Dask scheduler (default: local)"
+    )
+    p.add_argument(
+        "--workers", type=int, default=2, help="LocalCluster worker processes (default 2)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="TOML file overriding the defaults ([calibration] sets seed, runs, grid, ...)",
+    )
 
     p = add(
         "reproduce",

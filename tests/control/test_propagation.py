@@ -120,7 +120,9 @@ def test_nonlinear_variance_matches_monte_carlo():
     np.testing.assert_allclose(X.mean(axis=0), mu, atol=3e-3)
 
 
-def _toy_ocp(tightening: str, var: float, sw: float, prob: float = 0.9) -> tuple[MPC, HybridModel]:
+def _toy_ocp(
+    tightening: str, var: float, sw: float, prob: float = 0.9, allocation: str = "per-edge"
+) -> tuple[MPC, HybridModel]:
     A = np.array([[0.95, 0.05], [0.0, 0.9]])
     hm = HybridModel(
         linear_model(A, np.array([[0.1], [0.2]])),
@@ -134,16 +136,26 @@ def _toy_ocp(tightening: str, var: float, sw: float, prob: float = 0.9) -> tuple
         soft_states=(0,),
         soft_penalty=1e4,
         propagation=hm.propagation(),
-        chance_quantiles=np.array([norm.ppf(prob)]),
+        chance_probability=np.array([prob]),
+        edge_allocation=allocation,
         tightening=tightening,
     )
     bounds = lambda t: (np.full((11, 1), 0.5), np.full((11, 1), 3.0))  # noqa: E731
     return MPC(ocp, 1.0, np.array([0.0, 0.0]), np.zeros(1), soft_bounds=bounds), hm
 
 
-@pytest.mark.parametrize("tightening", ["zero-order", "full"])
-def test_tightening_is_quantile_times_std(tightening):
-    mpc, _ = _toy_ocp(tightening, 0.04, 0.05)
+@pytest.mark.parametrize(
+    ("tightening", "allocation", "quantile"),
+    [
+        ("zero-order", "per-edge", norm.ppf(0.9)),
+        ("full", "per-edge", norm.ppf(0.9)),
+        # both edges finite: each gets half the risk, P(inside) >= 0.9 by the union bound
+        ("zero-order", "split", norm.ppf(0.95)),
+        ("full", "split", norm.ppf(0.95)),
+    ],
+)
+def test_tightening_is_quantile_times_std(tightening, allocation, quantile):
+    mpc, _ = _toy_ocp(tightening, 0.04, 0.05, allocation=allocation)
     mpc.make_step(np.array([1.0, 0.0]), np.zeros(1))
     assert mpc.stats.success
     sigma = mpc.stats.predicted_sigma  # (N+1, 3)
@@ -151,9 +163,11 @@ def test_tightening_is_quantile_times_std(tightening):
     # the reference (0) is below the lower bound: the plan never crosses the tightened
     # bound, and rides exactly on it once the state has had time to come down
     x_plan = mpc.stats.predicted_x[1:, 0]
-    expected = 0.5 + norm.ppf(0.9) * std[1:]
-    assert np.all(x_plan >= expected - 1e-6)
-    np.testing.assert_allclose(x_plan[2:], expected[2:], atol=1e-5)
+    expected = 0.5 + quantile * std[1:]
+    open_band = expected <= 3.0 - quantile * std[1:]  # where the tightened band is not empty
+    assert open_band[:-1].all()
+    assert np.all(x_plan[open_band] >= expected[open_band] - 1e-6)
+    np.testing.assert_allclose(x_plan[2:][open_band[2:]], expected[2:][open_band[2:]], atol=1e-5)
     assert std[-1] > std[1] > 0
 
 
@@ -163,7 +177,7 @@ def test_zero_variance_smpc_equals_hybrid():
     from dataclasses import replace
 
     hybrid = MPC(
-        replace(ocp, propagation=None, chance_quantiles=np.zeros(0)),
+        replace(ocp, propagation=None, chance_probability=np.zeros(0)),
         1.0,
         np.zeros(2),
         np.zeros(1),

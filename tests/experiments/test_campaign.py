@@ -278,14 +278,17 @@ def test_summarize_controller_counts():
         base | {"violations": 0},
         base | {"violations": 2, "max_violation": 1.5, "failures": 1, "p90_step_ms": 9.0},
     ]
-    s = summarize_controller(results)
+    s = summarize_controller(results, target=0.01)
     assert s["step_violation_rate"]["k"] == 2 and s["step_violation_rate"]["n"] == 200
+    assert s["target"] == 0.01 and s["target_met"] is True  # 1 % <= 1 %
+    lo, hi = s["step_violation_rate"]["run_bootstrap"]
+    assert lo == 0.0 and hi == 0.02  # resampling the two runs: 0, 1 or 2 % of steps
     assert s["run_violation_rate"]["estimate"] == 0.5
     assert s["max_violation_mg_L"] == {"mean": 0.75, "worst": 1.5}
     assert s["failures"] == 1 and s["runs_with_failures"] == 1
     assert s["step_time_ms"]["p90_worst"] == 9.0
     # the band counts only its own steps when the episode reports them
-    s = summarize_controller([base | {"violations": 2, "n_band_steps": 40}])
+    s = summarize_controller([base | {"violations": 2, "n_band_steps": 40}], target=0.01)
     assert s["step_violation_rate"]["n"] == 40
 
 

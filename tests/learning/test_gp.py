@@ -257,7 +257,7 @@ def test_cholesky_jitter_adds_jitter_only_when_needed():
         ({"initial_lengthscales": [1.0, -1.0]}, ValueError, "initial_lengthscales"),
         ({"initial_lengthscales": 1e3}, ValueError, "within the bounds"),
         ({"initial_signal_variance": 0.0}, ValueError, "initial_signal_variance"),
-        ({"initial_signal_variance": 1e4}, ValueError, "within the bounds"),
+        ({"initial_signal_variance": 1e6}, ValueError, "within the bounds"),
     ],
 )
 def test_bad_settings(kwargs, exc, match):

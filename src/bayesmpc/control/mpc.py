@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 
 from bayesmpc.control.ocp import TrackingOCP, transcribe
+from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
+from bayesmpc.disturbances.base import DisturbanceModel
 from bayesmpc.validation import as_finite_array, check_int, check_positive
 
 BoundsFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -33,6 +35,9 @@ class StepStats:
     solve_time_s: float = 0.0
     fallback: bool = False
     slack_max: float = 0.0
+    slack_next: float = float("nan")
+    predicted_next: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    predicted_next_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
     predicted_x: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     predicted_u: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     predicted_sigma: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
@@ -64,6 +69,18 @@ class MPC:
     u_init:
         The input applied before the first step (for the rate penalty), and the
         safe input used when a solve fails before any plan exists.
+    sigma0:
+        Covariance of the initial state (nx, nx); zero (measured exactly) by default.
+    disturbance:
+        Forecast of the model parameters over the horizon (a
+        :class:`~bayesmpc.disturbances.DisturbanceModel`). It observes the measured
+        ``p`` at every step; its mean sets each stage's parameters and, in a stochastic
+        MPC, its covariance enters the propagation. Without one, the measured ``p`` is
+        held over the horizon.
+
+    After each step, :attr:`stats` holds the solver statistics and the plan's first
+    predicted state with its standard deviation (``predicted_next``,
+    ``predicted_next_std``) and slack (``slack_next``), for diagnosing violations.
     """
 
     def __init__(
@@ -82,8 +99,20 @@ class MPC:
         passes: int = 1,
         u_init: np.ndarray | None = None,
         sigma0: np.ndarray | None = None,
+        disturbance: DisturbanceModel | None = None,
     ) -> None:
+        if disturbance is not None and not isinstance(disturbance, DisturbanceModel):
+            raise TypeError(
+                "disturbance must implement reset(), observe(t, p) and forecast(times), "
+                f"got {type(disturbance).__name__}"
+            )
+        if disturbance is not None and ocp.covariance_in_nlp:
+            raise ValueError(
+                "a disturbance model needs tightening='zero-order': the full tightening "
+                "does not propagate the forecast covariance"
+            )
         self.ocp = ocp
+        self.disturbance = disturbance
         self.dt = check_positive("dt", dt)
         self.solver_name = solver
         self.jit = jit
@@ -116,6 +145,8 @@ class MPC:
         self._lam_x0: np.ndarray | None = None
         self._lam_g0: np.ndarray | None = None
         self._plan_u: np.ndarray | None = None
+        if getattr(self, "disturbance", None) is not None:
+            self.disturbance.reset()
 
     def _static_variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lay, ocp = self.layout, self.ocp
@@ -131,8 +162,6 @@ class MPC:
             lbx[lay.s.ravel()] = 0.0
         if lay.sigma.size:
             # diagonal entries of Σ are variances
-            from bayesmpc.control.propagation import vech_indices
-
             diag = [k for k, (i, j) in enumerate(vech_indices(ocp.nx)) if i == j]
             lbx[lay.sigma[:, diag].ravel()] = 0.0
         return lbx, ubx
@@ -149,9 +178,10 @@ class MPC:
         ocp, lay = self.ocp, self.layout
         x = as_finite_array("x", x, shape=(ocp.nx,))
         p = as_finite_array("p", p, shape=(ocp.np,))
+        stage_p, param_cov = self._stage_parameters(p, t)
         params = np.zeros(lay.n_p)
         params[lay.p_x0] = x
-        params[lay.p_model] = p
+        params[lay.p_model] = stage_p.ravel()
         params[lay.p_xref] = self.x_ref
         params[lay.p_uref] = self.u_ref
         params[lay.p_uprev] = self.u_prev
@@ -172,15 +202,19 @@ class MPC:
         # shifted previous plan); otherwise one pass solves the NLP itself.
         passes = self.passes if self._terms_fn is not None else 1
         for _ in range(passes):
-            backoff = sigma_plan = None
-            terms = self._plan_terms(w0, p)
+            std = sigma_plan = None
+            terms = self._plan_terms(w0, stage_p)
             if terms is not None:
-                mean_d, jac_d, z, var_d, A = terms
+                mean_d, jac_d, z, var_d, A, E = terms
                 if ocp.linearized is not None:
                     params[lay.p_lin] = np.vstack([mean_d, jac_d, z]).T.ravel()
                 if ocp.propagation is not None and not ocp.covariance_in_nlp:
-                    backoff, sigma_plan = self._zero_order_backoff(A, var_d)
-            lbg, ubg = self._constraint_bounds(t, backoff)
+                    sigma_plan = ocp.propagation.rollout_from_terms(
+                        A, var_d, self._sigma0_vech(), E, param_cov
+                    )
+                    std = self._soft_std(sigma_plan)
+                    self._tighten_inputs(sigma_plan, lbx, ubx)
+            lbg, ubg = self._constraint_bounds(t, std)
             args: dict[str, Any] = dict(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
             if lam_x0 is not None:
                 args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
@@ -210,11 +244,18 @@ class MPC:
             self.stats.predicted_u = self._plan_u
             if lay.s.size:  # in the soft states' own units
                 soft_scale = ocp.x_scale[list(ocp.soft_states)]
-                self.stats.slack_max = float(np.max(w[lay.s] * soft_scale))
+                slack = w[lay.s] * soft_scale
+                self.stats.slack_max = float(np.max(slack))
+                self.stats.slack_next = float(np.max(slack[1]))
             if lay.sigma.size:
                 self.stats.predicted_sigma = w[lay.sigma] * self._sigma_scale()
             elif sigma_plan is not None:
                 self.stats.predicted_sigma = sigma_plan
+            self.stats.predicted_next = self.stats.predicted_x[1]
+            if self.stats.predicted_sigma.size:
+                diag = [vech_indices(ocp.nx).index((i, i)) for i in range(ocp.nx)]
+                var = np.maximum(self.stats.predicted_sigma[1, diag], 0.0)
+                self.stats.predicted_next_std = np.sqrt(var)
         else:
             self.stats.fallback = True
             if self._plan_u is not None and len(self._plan_u) > 1:
@@ -234,9 +275,23 @@ class MPC:
         assert self.ocp.propagation is not None
         return self.ocp.propagation.vech_scale(self.ocp.x_scale)
 
-    def _sigma0_vech(self) -> np.ndarray:
-        from bayesmpc.control.propagation import vech_indices
+    def _stage_parameters(self, p: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """Each stage's parameters (N, np) and their covariance (or ``None``).
 
+        With a disturbance model: its forecast at the stage times ``t + k dt``, given
+        everything measured up to ``p`` at ``t``; without: ``p`` at every stage.
+        """
+        N = self.ocp.horizon
+        if self.disturbance is None:
+            return np.tile(p, (N, 1)), None
+        self.disturbance.observe(t, p)
+        fc = self.disturbance.forecast(t + self.dt * np.arange(N))
+        mean = np.asarray(fc.mean, dtype=float).reshape(N, self.ocp.np)
+        if not np.all(np.isfinite(mean)):
+            raise FloatingPointError(f"disturbance forecast is not finite at t = {t}")
+        return mean, np.asarray(fc.cov, dtype=float)
+
+    def _sigma0_vech(self) -> np.ndarray:
         n = self.ocp.nx
         S0 = np.zeros((n, n)) if self._sigma0 is None else np.asarray(self._sigma0, float)
         return np.array([S0[i, j] for i, j in vech_indices(n)])
@@ -250,7 +305,7 @@ class MPC:
         prop = ocp.propagation if ocp.propagation is not None else ocp.linearized.propagation()
         return prop.plan_terms(ocp.horizon, jit=self.jit)
 
-    def _plan_terms(self, w0: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    def _plan_terms(self, w0: np.ndarray, stage_p: np.ndarray) -> tuple[np.ndarray, ...] | None:
         """Learned mean, Jacobian, variance and closed-loop Jacobians along the initial guess.
 
         Needed when the learned mean is linearized or the tightening is zero-order;
@@ -261,24 +316,47 @@ class MPC:
             return None
         X = (w0[lay.x[:-1]] * ocp.x_scale).T
         U = (w0[lay.u] * ocp.u_scale).T
-        return tuple(np.array(a) for a in self._terms_fn(X, U, p))
+        return tuple(np.array(a) for a in self._terms_fn(X, U, stage_p.T))
 
-    def _zero_order_backoff(
-        self, A: np.ndarray, var_d: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Back-offs Φ⁻¹(p) σ_k (N+1, ns) from Σ propagated along the initial guess."""
+    def _soft_std(self, sigma: np.ndarray) -> np.ndarray:
+        """Standard deviations (N+1, ns) of the soft states from Σ_0..N (vech rows)."""
         ocp = self.ocp
         assert ocp.propagation is not None
-        sigma = ocp.propagation.rollout_from_terms(A, var_d, self._sigma0_vech())
-        from bayesmpc.control.propagation import vech_indices
-
         idx = vech_indices(ocp.nx)
         diag = [idx.index((i, i)) for i in ocp.soft_states]
-        std = np.sqrt(np.maximum(sigma[:, diag], 0.0) + ocp.propagation.variance_floor)
-        return std * ocp.chance_quantiles, sigma
+        return np.sqrt(np.maximum(sigma[:, diag], 0.0) + ocp.propagation.variance_floor)
+
+    def _tighten_inputs(self, sigma: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> None:
+        """Tighten the input bounds by the spread ``K Σ_k Kᵀ`` that the feedback implies.
+
+        With a feedback gain ``u = ū + K (x − μ)`` in the propagation, the input is
+        random too; its chance constraints ``P(u_lb ≤ u_k ≤ u_ub) ≥ p`` (the first soft
+        state's probability and allocation) become bounds on ``ū_k``. Bounds that would
+        cross are pinned at their midpoint.
+        """
+        ocp, lay = self.ocp, self.layout
+        K = ocp.propagation.K if ocp.propagation is not None else None
+        if K is None or not ocp.ns:
+            return
+        n = ocp.nx
+        rows, cols = np.array(vech_indices(n)).T
+        S = np.zeros((ocp.horizon, n, n))
+        S[:, rows, cols] = sigma[: ocp.horizon]
+        S[:, cols, rows] = sigma[: ocp.horizon]
+        std_u = np.sqrt(np.maximum(np.einsum("ij,kjl,ml->kim", K, S, K).diagonal(0, 1, 2), 0.0))
+        finite = np.isfinite(ocp.u_lb) & np.isfinite(ocp.u_ub)
+        q = ocp.quantile(finite, probability=ocp.chance_probability[0])
+        lo = ocp.u_lb + q * std_u
+        hi = ocp.u_ub - q * std_u
+        mid = 0.5 * (ocp.u_lb + ocp.u_ub)
+        cross = lo > hi
+        lo = np.where(cross, mid, lo)
+        hi = np.where(cross, mid, hi)
+        lbx[lay.u] = lo / ocp.u_scale
+        ubx[lay.u] = hi / ocp.u_scale
 
     def _constraint_bounds(
-        self, t: float, backoff: np.ndarray | None = None
+        self, t: float, std: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         lay, ocp = self.layout, self.ocp
         lbg, ubg = self._lbg, self._ubg  # dynamics: equality 0
@@ -291,8 +369,9 @@ class MPC:
                 lo, hi = self.soft_bounds(times)
                 lo = np.asarray(lo, float).reshape(ocp.horizon + 1, ocp.ns)
                 hi = np.asarray(hi, float).reshape(ocp.horizon + 1, ocp.ns)
-            if backoff is not None:
-                lo, hi = lo + backoff, hi - backoff
+            if std is not None:  # zero-order chance-constraint tightening
+                q = ocp.quantile(np.isfinite(lo) & np.isfinite(hi))
+                lo, hi = lo + q * std, hi - q * std
             scale = ocp.x_scale[list(ocp.soft_states)]
             lbg[lay.g_soft_lo] = lo / scale
             ubg[lay.g_soft_lo] = np.inf

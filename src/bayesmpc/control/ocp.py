@@ -16,10 +16,15 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
+from scipy.stats import norm
 
 from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.control.propagation import CovariancePropagation, sym_from_vech
 from bayesmpc.validation import check_int, check_nonnegative
+
+EDGE_ALLOCATIONS = ("split", "per-edge")
+"""How a two-sided chance constraint ``P(lo ≤ x ≤ hi) ≥ p`` shares its risk ``1 − p``
+between its edges (see :meth:`TrackingOCP.quantile`)."""
 
 TIGHTENINGS = ("zero-order", "full")
 """How chance constraints are tightened in the stochastic MPC:
@@ -42,10 +47,12 @@ class TrackingOCP:
     (k = 0..N-1) + ||x_N - x_ref||²_Qt, plus the exact penalty on slacks of the soft
     (chance) constraints, plus optionally the trace terms of the expected cost.
 
-    ``step(x, u, p) -> x_next`` is the (mean) prediction model. Soft constraints
-    apply to the states in ``soft_states``, with time-varying bounds supplied per
-    solve. With ``propagation`` set, those bounds are tightened by
-    ``Φ⁻¹(p_i) sqrt(Σ_ii)`` (the stochastic MPC).
+    ``step(x, u, p) -> x_next`` is the (mean) prediction model; ``p`` may differ from
+    stage to stage (a disturbance forecast). Soft constraints apply to the states in
+    ``soft_states``, with time-varying bounds supplied per solve. With ``propagation``
+    set, those bounds are chance constraints ``P(lo ≤ x_i ≤ hi) ≥ chance_probability[i]``,
+    tightened by ``γ q sqrt(Σ_ii)`` with ``γ = backoff_multiplier`` and the Gaussian
+    quantile ``q`` of :meth:`quantile` (the stochastic MPC).
     """
 
     step: ca.Function
@@ -64,7 +71,9 @@ class TrackingOCP:
     soft_penalty: float = 1.0e4
     soft_quadratic: float = 1.0e2
     propagation: CovariancePropagation | None = None
-    chance_quantiles: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    chance_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    edge_allocation: str = "split"
+    backoff_multiplier: float = 1.0
     cost_trace: bool = False
     tightening: str = "zero-order"
     linearized: HybridModel | None = None
@@ -96,17 +105,44 @@ class TrackingOCP:
             )
         check_nonnegative("soft_penalty", self.soft_penalty)
         check_nonnegative("soft_quadratic", self.soft_quadratic)
-        q = np.asarray(self.chance_quantiles, dtype=float).ravel()
+        q = np.asarray(self.chance_probability, dtype=float).ravel()
         if self.propagation is not None and q.size != len(self.soft_states):
             raise ValueError(
-                f"chance_quantiles needs one entry per soft state ({len(self.soft_states)}), "
+                f"chance_probability needs one entry per soft state ({len(self.soft_states)}), "
                 f"got {q.size}"
             )
-        object.__setattr__(self, "chance_quantiles", q)
+        if np.any((q <= 0) | (q >= 1)):
+            raise ValueError(f"chance_probability must lie in (0, 1), got {q}")
+        object.__setattr__(self, "chance_probability", q)
+        if self.edge_allocation not in EDGE_ALLOCATIONS:
+            raise ValueError(
+                f"unknown edge_allocation {self.edge_allocation!r}; expected one of "
+                f"{', '.join(EDGE_ALLOCATIONS)}"
+            )
+        check_nonnegative("backoff_multiplier", self.backoff_multiplier)
         if self.tightening not in TIGHTENINGS:
             raise ValueError(
                 f"unknown tightening {self.tightening!r}; expected one of {', '.join(TIGHTENINGS)}"
             )
+
+    def quantile(
+        self, two_sided: np.ndarray | bool, probability: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Back-off factors ``γ q`` per soft state (broadcast over ``two_sided``).
+
+        ``probability`` overrides ``chance_probability`` (e.g. for the inputs).
+        ``two_sided`` says, per stage and soft state, whether both edges are finite.
+        With ``edge_allocation == "split"`` a two-sided constraint gives each edge the
+        risk ``(1 − p)/2`` (``q = Φ⁻¹(1 − (1 − p)/2)``), so that by the union bound
+        ``P(lo ≤ x ≤ hi) ≥ p``; a one-sided one gives its edge ``1 − p``. With
+        ``"per-edge"`` every edge gets ``1 − p`` (``P(inside) ≥ 2p − 1`` if both bind).
+        """
+        p = self.chance_probability if probability is None else np.asarray(probability, float)
+        one = norm.ppf(p)
+        if self.edge_allocation == "per-edge":
+            return self.backoff_multiplier * np.broadcast_to(one, np.shape(two_sided) or p.shape)
+        two = norm.ppf(1 - (1 - p) / 2)
+        return self.backoff_multiplier * np.where(two_sided, two, one)
 
     @property
     def n_lin(self) -> int:
@@ -133,7 +169,7 @@ class TrackingOCP:
 
     @property
     def np(self) -> int:
-        """Number of model parameters (held constant over the horizon)."""
+        """Number of model parameters per stage (they may differ from stage to stage)."""
         return self.step.size1_in(2)
 
     @property
@@ -156,7 +192,7 @@ class Layout:
     g_soft_hi: np.ndarray  # (N+1, ns)
     n_g: int
     p_x0: slice
-    p_model: slice
+    p_model: slice  # (N, np) stage-major
     p_xref: slice
     p_uref: slice
     p_uprev: slice
@@ -174,7 +210,7 @@ def transcribe(ocp: TrackingOCP) -> tuple[dict, Layout]:
     # parameters
     sizes = {
         "x0": nx,
-        "model": ocp.np,
+        "model": N * ocp.np,  # the parameters of each stage k = 0..N-1 (stage-major)
         "xref": nx,
         "uref": nu,
         "uprev": nu,
@@ -186,7 +222,11 @@ def transcribe(ocp: TrackingOCP) -> tuple[dict, Layout]:
         offsets[name] = slice(off, off + size)
         off += size
     P = ca.SX.sym("P", off)
-    pm = P[offsets["model"]]  # x0 is imposed through the bounds of x_0
+    pmodel = P[offsets["model"]]  # x0 is imposed through the bounds of x_0
+
+    def pm(k: int) -> ca.SX:
+        return pmodel[k * ocp.np : (k + 1) * ocp.np]
+
     xref, uref, uprev = P[offsets["xref"]], P[offsets["uref"]], P[offsets["uprev"]]
 
     xs_ = ca.DM(ocp.x_scale)
@@ -212,7 +252,9 @@ def transcribe(ocp: TrackingOCP) -> tuple[dict, Layout]:
         n_g += expr.numel()
 
     Qd, Qtd, Rd, Rcd = (ca.DM(a) for a in (ocp.Q, ocp.Qt, ocp.R, ocp.Rc))
-    q = ca.DM(ocp.chance_quantiles)
+    # Σ inside the NLP: the bounds' finiteness is known only per solve, so a two-sided
+    # allocation is assumed (conservative where only one edge is finite).
+    q = ca.DM(ocp.quantile(np.ones(ns, dtype=bool))) if prop is not None else None
     soft = list(ocp.soft_states)
     soft_scale = ca.DM(ocp.x_scale[soft]) if ns else None
     sig_scale = ca.DM(prop.vech_scale(ocp.x_scale)) if prop is not None else None
@@ -260,13 +302,13 @@ def transcribe(ocp: TrackingOCP) -> tuple[dict, Layout]:
             break
         # dynamics (multiple shooting); next stage's state variables come next in w
         if ocp.linearized is not None:
-            x_next = affine(xk, uk, pm, *_lin_params(k))
+            x_next = affine(xk, uk, pm(k), *_lin_params(k))
         else:
-            x_next = ocp.step(xk, uk, pm)
+            x_next = ocp.step(xk, uk, pm(k))
         xn = new_var(f"x_{k + 1}", nx, idx_x) * xs_
         defect = [(x_next - xn) / xs_]
         if prop is not None:
-            sig_next = prop.step(xk, uk, pm, sigk)
+            sig_next = prop.step(xk, uk, pm(k), sigk)
             sn = new_var(f"sigma_{k + 1}", nv, idx_sig) * sig_scale
             defect.append((sig_next - sn) / sig_scale)
             sigk = sn

@@ -10,6 +10,15 @@ linearization ``[∇_x f + B ∇_x μ_d … ]``: with the cross-covariance
 
 (plus ``∇_u`` terms with a feedback gain ``u = ū + K (x − μ)``) is what is computed.
 Covariances are stored as their lower-triangular entries (``vech``), without duplicates.
+
+Uncertain parameters (a disturbance forecast ``p_k ~ N(p̄_k, Σ_P)``, correlated over the
+stages) add, with ``E_k = ∂(f + B μ_d)/∂p`` at stage ``k``, the sensitivity recursion
+
+    G_0 = 0,   G_{k+1} = A_k G_k + E_k S_k,   Σ^x_k += G_k Σ_P G_kᵀ,
+
+where ``S_k`` picks stage ``k``'s parameters out of the stacked vector: the parameter
+error is independent of the noise and of the learned model's error, so the two parts
+add (:meth:`CovariancePropagation.rollout_from_terms`).
 """
 
 from __future__ import annotations
@@ -109,10 +118,12 @@ class CovariancePropagation:
     def plan_terms(self, horizon: int, jit: bool = False) -> ca.Function:
         """Per-stage terms along a plan, one mapped call (optionally JIT-compiled).
 
-        ``(X (nx,N), U (nu,N), p) -> (mean_d (nd,N), jac_d (nd·nz,N), z (nz,N),
-        var_d (nd,N), A (nx·nx,N))``: the learned mean, its Jacobian with respect to
-        the features, the features, the learned (latent) variance and the closed-loop
-        state Jacobian ``A = ∇_x (f + B μ_d)`` (+ ``∇_u (…) K``), column-major.
+        ``(X (nx,N), U (nu,N), P (np,N)) -> (mean_d (nd,N), jac_d (nd·nz,N), z (nz,N),
+        var_d (nd,N), A (nx·nx,N), E (nx·np,N))``: the learned mean, its Jacobian with
+        respect to the features, the features, the learned (latent) variance, the
+        closed-loop state Jacobian ``A = ∇_x (f + B μ_d)`` (+ ``∇_u (…) K``) and the
+        parameter Jacobian ``E = ∂f/∂p``, column-major. ``P`` may also be one column,
+        the same parameters at every stage.
         """
         key = f"_plan_terms_{horizon}_{jit}"
         cached = self.__dict__.get(key)
@@ -145,31 +156,55 @@ class CovariancePropagation:
         fx = ca.Function(
             "df",
             [xs, us, ps],
-            [ca.jacobian(self.nominal(xs, us, ps), xs), ca.jacobian(self.nominal(xs, us, ps), us)],
+            [
+                ca.jacobian(self.nominal(xs, us, ps), xs),
+                ca.jacobian(self.nominal(xs, us, ps), us),
+                ca.jacobian(self.nominal(xs, us, ps), ps),
+            ],
         )
         Zx, Zu = zx(x, u)
-        Fx, Fu = fx(x, u, p)
+        Fx, Fu, Fp = fx(x, u, p)
         A = Fx + B @ J @ Zx
         if self.K is not None:
             A = A + (Fu + B @ J @ Zu) @ ca.DM(self.K)
-        stage = ca.Function("plan_stage", [x, u, p], [mean_d, jac_d, z, var_d, ca.vec(A)])
+        stage = ca.Function(
+            "plan_stage", [x, u, p], [mean_d, jac_d, z, var_d, ca.vec(A), ca.vec(Fp)]
+        )
         fn = stage.map(horizon)
         object.__setattr__(self, key, fn)
         return fn
 
     def rollout_from_terms(
-        self, A: np.ndarray, var_d: np.ndarray, sigma0_vech: np.ndarray
+        self,
+        A: np.ndarray,
+        var_d: np.ndarray,
+        sigma0_vech: np.ndarray,
+        E: np.ndarray | None = None,
+        param_cov: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Σ_0..N (N+1, n_vech) from per-stage ``A`` (nx·nx, N) and ``var_d`` (nd, N)."""
-        n = self.nx
-        idx = vech_indices(n)
+        """Σ_0..N (N+1, n_vech) from per-stage ``A`` (nx·nx, N) and ``var_d`` (nd, N).
+
+        With ``E`` (nx·np, N) and ``param_cov`` (N·np, N·np, stage-major) the
+        covariance of uncertain, correlated stage parameters is added.
+        """
+        n, N = self.nx, A.shape[1]
+        rows, cols = np.array(vech_indices(n)).T
         S = np.zeros((n, n))
-        for k, (i, j) in enumerate(idx):
-            S[i, j] = S[j, i] = sigma0_vech[k]
-        out = [np.array([S[i, j] for i, j in idx])]
+        S[rows, cols] = S[cols, rows] = sigma0_vech
+        out = np.zeros((N + 1, self.n_vech))
+        out[0] = S[rows, cols]
         B = self.B
-        for k in range(A.shape[1]):
+        with_params = E is not None and param_cov is not None and np.any(param_cov)
+        if with_params:
+            n_p = E.shape[0] // n
+            G = np.zeros((n, N * n_p))
+        for k in range(N):
             Ak = A[:, k].reshape(n, n, order="F")
             S = Ak @ S @ Ak.T + (B * (var_d[:, k] + self.sigma_w)) @ B.T
-            out.append(np.array([S[i, j] for i, j in idx]))
-        return np.array(out)
+            total = S
+            if with_params:
+                G = Ak @ G
+                G[:, k * n_p : (k + 1) * n_p] += E[:, k].reshape(n, n_p, order="F")
+                total = S + G @ param_cov @ G.T
+            out[k + 1] = total[rows, cols]
+        return out

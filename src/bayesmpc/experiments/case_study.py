@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import casadi as ca
 import numpy as np
-from scipy.stats import norm
 
 from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.control.mpc import MPC
@@ -46,9 +45,11 @@ def tracking_ocp(
     soft_penalty: float = 1.0e4,
     tightening: str = "zero-order",
     linearized: HybridModel | None = None,
+    edge_allocation: str = "split",
+    backoff_multiplier: float = 1.0,
 ) -> TrackingOCP:
     """The case study's tracking OCP; ``band`` adds the soft biomass band constraint."""
-    quantiles = np.array([norm.ppf(probability)]) if propagation is not None else np.zeros(0)
+    chance = np.array([probability]) if propagation is not None else np.zeros(0)
     return TrackingOCP(
         step=step,
         horizon=horizon,
@@ -65,7 +66,9 @@ def tracking_ocp(
         soft_states=(0,) if band else (),
         soft_penalty=soft_penalty,
         propagation=propagation,
-        chance_quantiles=quantiles,
+        chance_probability=chance,
+        edge_allocation=edge_allocation,
+        backoff_multiplier=backoff_multiplier,
         cost_trace=cost_trace,
         tightening=tightening,
         linearized=linearized,

@@ -15,8 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from bayesmpc.control.feedback import linearize, lqr_gain
 from bayesmpc.control.hybrid import HybridModel, state_features
 from bayesmpc.control.mpc import MPC
+from bayesmpc.control.ocp import EDGE_ALLOCATIONS, TIGHTENINGS
+from bayesmpc.control.solvers import HESSIANS
+from bayesmpc.disturbances.base import KnownFuture
+from bayesmpc.disturbances.gp_forecast import GaussianProcessForecast, TimeKernel
 from bayesmpc.experiments.case_study import (
     NAMES,
     band_bounds,
@@ -28,18 +33,72 @@ from bayesmpc.learning.multi_output import IndependentOutputs
 from bayesmpc.learning.registry import known_kinds
 from bayesmpc.settings import Settings, setting
 from bayesmpc.simulation.closed_loop import simulate
+from bayesmpc.simulation.diagnosis import (
+    calibration_counts,
+    classify_violations,
+    standardized_errors,
+)
 from bayesmpc.simulation.noise import gaussian_noise
 from bayesmpc.simulation.trajectory import Trajectory
-from bayesmpc.systems.wwtp import Influent, WWTPSettings, funnel_bounds
-from bayesmpc.validation import check_int, check_positive, check_probability
+from bayesmpc.systems.base import discretize
+from bayesmpc.systems.wwtp import Influent, WWTPSettings, contois_plant, funnel_bounds
+from bayesmpc.validation import check_int, check_nonnegative, check_positive, check_probability
 
 KIND_OF = {"gp": "gp", "sparse-gp": "sparse-gp", "bnn": "bnn"}
+CLAIRVOYANT = "clairvoyant"
+"""A reference, not a controller one can build: MPC with the true plant as its model and
+the true future S_f, no learning, no uncertainty, same horizon, band and penalty. What it
+still violates, no MPC with this horizon avoids by better models or forecasts."""
 CONTROLLERS = (
     "nominal",
+    CLAIRVOYANT,
     *(f"hybrid-{k}" for k in known_kinds()),
     *(f"smpc-{k}" for k in known_kinds()),
 )
 DEFAULT_CONTROLLERS = ("nominal", "hybrid-gp", "hybrid-bnn", "smpc-gp", "smpc-bnn")
+
+
+@dataclass(frozen=True)
+class InfluentForecastSettings(Settings):
+    """The stochastic MPCs' forecast of S_f: a Gaussian process in time (disturbances).
+
+    The defaults are the maximum-marginal-likelihood fit on the S_f series of the default
+    training data (``python benchmarks/fit_influent_forecast.py --data RUN``, recorded in
+    ``benchmarks/results/influent_forecast.json``).
+    """
+
+    model: str = setting(
+        "gp",
+        "gp (Gaussian process in time conditioned on the measured S_f history) or "
+        "constant (the current S_f held over the horizon, no uncertainty; the spec's reading)",
+    )
+    variance: float = setting(6.76e4, "signal variance of the squared-exponential kernel, (mg/L)^2")
+    lengthscale: float = setting(4.26, "length scale of the kernel, d")
+    mean: float = setting(5500.4, "prior mean of S_f, mg/L")
+    noise: float = setting(1.0, "measurement-noise variance of S_f, (mg/L)^2")
+    window: int = setting(48, "measured S_f samples kept (48 = 6 d at dt = 0.125 d)")
+    stride: int = setting(2, "condition on every stride-th kept sample (newest always)")
+    in_hybrid: bool = setting(
+        False, "also give the certainty-equivalent hybrid MPCs the forecast mean (spec: off)"
+    )
+
+    def validate(self) -> None:
+        if self.model not in ("gp", "constant"):
+            raise ValueError(f"model must be 'gp' or 'constant', got {self.model!r}")
+        check_positive("variance", self.variance)
+        check_positive("lengthscale", self.lengthscale)
+        check_positive("noise", self.noise)
+        check_int("window", self.window, minimum=1)
+        check_int("stride", self.stride, minimum=1)
+
+    def build(self) -> GaussianProcessForecast | None:
+        """The forecast model (``None`` for ``model = "constant"``)."""
+        if self.model == "constant":
+            return None
+        kernel = TimeKernel(
+            variance=self.variance, lengthscale=self.lengthscale, mean=self.mean, noise=self.noise
+        )
+        return GaussianProcessForecast([kernel], window=self.window, stride=self.stride)
 
 
 @dataclass(frozen=True)
@@ -48,7 +107,32 @@ class ClosedLoopSettings(Settings):
 
     days: float = setting(50.0, "length of the closed loop, d")
     horizon: int = setting(32, "MPC horizon N, steps")
-    probability: float = setting(0.99, "chance-constraint probability of the biomass band")
+    probability: float = setting(
+        0.99,
+        "chance-constraint probability of the biomass band; the single source of the "
+        "back-offs, the campaign target (1 - p) and the target line in the figures",
+    )
+    edge_allocation: str = setting(
+        "split",
+        "two-sided band: split (each edge gets (1-p)/2, so P(inside) >= p by the union bound) "
+        "or per-edge (each edge 1-p)",
+    )
+    backoff_multiplier: float = setting(
+        1.0, "gamma: the back-offs are gamma * q * sigma (1 = the Gaussian theory)"
+    )
+    calibrated: tuple[tuple[str, float], ...] = setting(
+        (),
+        "per-controller gamma from `bayesmpc calibrate` ((name, gamma) pairs); read from "
+        "RUN/calibration.json by closed-loop and campaign, overriding backoff_multiplier",
+    )
+    feedback: bool = setting(
+        True,
+        "stochastic MPCs propagate with the LQR feedback u = u_bar + K (x - mu) "
+        "(LQR on the hybrid model at the reference, weights Q and R + Rc)",
+    )
+    forecast: InfluentForecastSettings = setting(
+        InfluentForecastSettings(), "forecast of the influent S_f over the horizon"
+    )
     soft_penalty: float = setting(
         1.0e7, "exact (L1) penalty per unit slack of the band, in units of x_scale"
     )
@@ -79,8 +163,16 @@ class ClosedLoopSettings(Settings):
         check_positive("days", self.days)
         check_int("horizon", self.horizon, minimum=1)
         check_probability("probability", self.probability)
-        from bayesmpc.control.ocp import TIGHTENINGS
-        from bayesmpc.control.solvers import HESSIANS
+        if self.edge_allocation not in EDGE_ALLOCATIONS:
+            raise ValueError(
+                f"edge_allocation must be one of {EDGE_ALLOCATIONS}, got {self.edge_allocation!r}"
+            )
+        check_nonnegative("backoff_multiplier", self.backoff_multiplier)
+        for entry in self.calibrated:
+            if len(entry) != 2 or entry[0] not in CONTROLLERS or float(entry[1]) < 0:
+                raise ValueError(
+                    f"calibrated must hold (controller, gamma >= 0) pairs, got {entry!r}"
+                )
 
         if self.tightening not in TIGHTENINGS:
             raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
@@ -96,6 +188,15 @@ class ClosedLoopSettings(Settings):
                 raise ValueError(
                     f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}"
                 )
+
+    def multiplier(self, name: str) -> float:
+        """The back-off multiplier gamma of controller ``name``."""
+        return float(dict(self.calibrated).get(name, self.backoff_multiplier))
+
+    @property
+    def target_rate(self) -> float:
+        """The violation rate the chance constraint promises, 1 - probability."""
+        return 1.0 - self.probability
 
 
 def load_models(run_dir: str | os.PathLike) -> dict[str, IndependentOutputs]:
@@ -128,22 +229,41 @@ def hybrid_model(wwtp: WWTPSettings, bundle: IndependentOutputs) -> HybridModel:
     )
 
 
+def feedback_gain(wwtp: WWTPSettings, hm: HybridModel) -> np.ndarray:
+    """LQR gain (nu × nx) of the hybrid mean model linearized at the reference.
+
+    Weights: the OCP's Q, and R + Rc on the input (the rate penalty is what keeps the
+    MPC's own feedback gentle; without it the assumed feedback would be too strong).
+    """
+    A, B = linearize(
+        hm.mean_step(), np.array(wwtp.x_ref), np.array(wwtp.u_ref), np.array([wwtp.influent.base])
+    )
+    return lqr_gain(A, B, np.array(wwtp.Q), np.array(wwtp.R) + np.array(wwtp.Rc))
+
+
 def build_controller(
     name: str, models: dict[str, IndependentOutputs], wwtp: WWTPSettings, cl: ClosedLoopSettings
 ) -> MPC:
     """Build controller ``name`` once (its NLP is re-solved every step)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")
-    propagation = linearized = None
+    propagation = linearized = disturbance = None
+    stochastic = name.startswith("smpc-")
     if name == "nominal":
         step = nominal_step(wwtp)
+    elif name == CLAIRVOYANT:
+        step = discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", wwtp.rk4_substeps)
+        disturbance = KnownFuture(1)
     else:
         hm = hybrid_model(wwtp, _model_for(name, models))
         step = hm.mean_step()
-        if name.startswith("smpc-"):
-            propagation = hm.propagation()
+        if stochastic:
+            K = feedback_gain(wwtp, hm) if cl.feedback else None
+            propagation = hm.propagation(K=K)
         if cl.learned_mean == "linearized":
             linearized = hm
+        if stochastic or cl.forecast.in_hybrid:
+            disturbance = cl.forecast.build()
     ocp = tracking_ocp(
         wwtp,
         step,
@@ -155,6 +275,8 @@ def build_controller(
         soft_penalty=cl.soft_penalty,
         tightening=cl.tightening,
         linearized=linearized,
+        edge_allocation=cl.edge_allocation,
+        backoff_multiplier=cl.multiplier(name),
     )
     return MPC(
         ocp,
@@ -166,6 +288,7 @@ def build_controller(
         hessian=cl.hessian,
         jit=cl.jit,
         passes=cl.passes,
+        disturbance=disturbance,
     )
 
 
@@ -182,16 +305,38 @@ def band_violations(wwtp: WWTPSettings, t: np.ndarray, X: np.ndarray) -> np.ndar
     return np.maximum(lo - X, 0.0) + np.maximum(X - hi, 0.0)
 
 
-def closed_loop_cost(wwtp: WWTPSettings, traj: Trajectory) -> float:
-    """Realized stage cost sum of the spec (states after each step, inputs and rates)."""
+def closed_loop_cost(wwtp: WWTPSettings, traj: Trajectory, from_time: float = 0.0) -> float:
+    """Realized stage cost sum of the spec (states after each step, inputs and rates).
+
+    Only steps whose input is applied at ``t ≥ from_time`` (d) count: ``from_time = 0``
+    is the whole run, which start-up dominates; the band's start time gives the cost
+    of the band phase, where the chance constraint acts.
+    """
     ex = traj.x[1:] - np.array(wwtp.x_ref)
     eu = traj.u - np.array(wwtp.u_ref)
     du = np.diff(np.vstack([np.array(wwtp.u_ref)[None, :], traj.u]), axis=0)
-    return float(
-        np.sum(ex**2 * np.array(wwtp.Q))
-        + np.sum(eu**2 * np.array(wwtp.R))
-        + np.sum(du**2 * np.array(wwtp.Rc))
+    stage = (
+        np.sum(ex**2 * np.array(wwtp.Q), axis=1)
+        + np.sum(eu**2 * np.array(wwtp.R), axis=1)
+        + np.sum(du**2 * np.array(wwtp.Rc), axis=1)
     )
+    return float(np.sum(stage[traj.t[:-1] >= from_time]))
+
+
+def episode_diagnosis(wwtp: WWTPSettings, traj: Trajectory) -> dict[str, Any]:
+    """Violations by edge and planned/unplanned, and the calibration of the X predictions.
+
+    Over the band steps (``t_{k+1} ≥`` the band's start): see
+    :mod:`bayesmpc.simulation.diagnosis`.
+    """
+    t_next = traj.t[1:]
+    band = t_next >= wwtp.funnel.start_time
+    lo, hi = funnel_bounds(wwtp, t_next[band])
+    X_next = traj.x[1:, 0][band]
+    out: dict[str, Any] = classify_violations(X_next, lo, hi, traj.slack_next[band])
+    z = standardized_errors(X_next, traj.predicted_next[band, 0], traj.predicted_next_std[band, 0])
+    out["z_calibration"] = calibration_counts(z)
+    return out
 
 
 def run_episode(
@@ -206,6 +351,8 @@ def run_episode(
     """One closed loop of ``controller``; returns the trajectory and its summary."""
     steps = round(cl.days / wwtp.dt)
     influent, noise = realization(wwtp, seed, run, steps)
+    if isinstance(controller.disturbance, KnownFuture):  # the clairvoyant reference
+        controller.disturbance.set_signal(influent)
     controller.reset()
     tic = time.perf_counter()
     traj = simulate(
@@ -236,6 +383,9 @@ def run_episode(
         "soft_slack_max": float(traj.slack_max.max()),
         "n_steps": steps,
         "n_band_steps": int(np.sum(traj.t[1:] >= wwtp.funnel.start_time)),
+        "band_cost": closed_loop_cost(wwtp, traj, from_time=wwtp.funnel.start_time),
+        "backoff_multiplier": controller.ocp.backoff_multiplier,
+        **episode_diagnosis(wwtp, traj),
     }
     return traj, summary
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bayesmpc.experiments.calibration import CalibrationSettings
 from bayesmpc.experiments.closed_loop import ClosedLoopSettings
 from bayesmpc.experiments.data import DataSettings
 from bayesmpc.experiments.evaluate import EvaluationSettings
@@ -25,6 +26,9 @@ class CaseStudyConfig(Settings):
     )
     closed_loop: ClosedLoopSettings = setting(ClosedLoopSettings(), "closed-loop comparison")
     timing: TimingSettings = setting(TimingSettings(), "computation-time study (spec section 8)")
+    calibration: CalibrationSettings = setting(
+        CalibrationSettings(), "back-off calibration by campaigns (bayesmpc calibrate)"
+    )
 
 
 def load_config(path: str | None) -> CaseStudyConfig:

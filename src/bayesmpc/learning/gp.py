@@ -178,7 +178,7 @@ class _GPBase(Regressor):
         initial_lengthscales: Sequence[float] | float | None = None,
         initial_signal_variance: float | None = None,
         lengthscale_bounds: tuple[float, float] = (1e-2, 1e2),
-        signal_variance_bounds: tuple[float, float] = (1e-3, 1e2),
+        signal_variance_bounds: tuple[float, float] = (1e-3, 1e4),
         noise_variance_bounds: tuple[float, float] = (1e-6, 10.0),
         max_iter: int = 500,
     ) -> None:
@@ -389,7 +389,30 @@ class _GPBase(Regressor):
             "jitter": self._jitter,
             "log_marginal_likelihood": self._lml,
             "fit_seconds": self._fit_seconds,
+            "at_bounds": self.hyperparameters_at_bounds(),
         }
+
+    def hyperparameters_at_bounds(self, rtol: float = 1e-3) -> list[str]:
+        """Names of fitted hyperparameters that sit on their optimizer bound.
+
+        A hyperparameter on its bound means the likelihood wanted it further out: the
+        model's uncertainty is then set by the bound, not by the data. ``bayesmpc train``
+        prints and records these.
+        """
+        self._require_fitted()
+        out = []
+
+        def near(value: float, bounds: tuple[float, float]) -> bool:
+            return any(abs(math.log(value) - math.log(b)) < rtol for b in bounds)
+
+        for i, ls in enumerate(self._lengthscales):
+            if near(float(ls), self.lengthscale_bounds):
+                out.append(f"lengthscale[{i}]")
+        if near(self._sf2, self.signal_variance_bounds):
+            out.append("signal_variance")
+        if self.learns_noise and near(self._sn2, self.noise_variance_bounds):
+            out.append("noise_variance")
+        return out
 
     def _common_state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         assert self._x_scaler is not None and self._y_scaler is not None

@@ -70,7 +70,8 @@ def campaign_figure(
     trajectories: dict,
     t,
     lower_edge=None,
-    target: float = 0.01,
+    *,
+    target: float,
     percentiles: tuple[float, float] = (5.0, 95.0),
 ):
     """Monte Carlo campaign: violation rates against the target, X spread near the edge.
@@ -346,4 +347,49 @@ def step_response_figure(
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
     fig.suptitle(title, fontsize=11)
+    return fig
+
+
+def tradeoff_figure(
+    curves: Mapping[str, Sequence[tuple[float, float, float]]],
+    chosen: Mapping[str, float],
+    references: Mapping[str, tuple[float, float]],
+    target: float,
+):
+    """The price of safety: step violation rate against the band-phase cost.
+
+    ``curves[name]`` holds ``(gamma, rate, cost)`` per evaluated back-off multiplier
+    (rate a fraction, cost the mean realized band-phase stage cost);
+    ``chosen[name]`` marks the calibrated gamma; ``references[name] = (rate, cost)``
+    adds single points (e.g. the hybrid MPC); ``target`` is 1 - p.
+    """
+    fig, ax = styled_figure(1, 1, figsize=(6.4, 4.4))
+    for i, (name, points) in enumerate(curves.items()):
+        pts = sorted(points)
+        g = [p[0] for p in pts]
+        rate = [100 * p[1] for p in pts]
+        cost = [p[2] for p in pts]
+        ax.plot(cost, rate, "o-", color=f"C{i}", label=name)
+        for gi, ci, ri in zip(g, cost, rate, strict=True):
+            ax.annotate(
+                f"γ={gi:g}", (ci, ri), textcoords="offset points", xytext=(4, 4), fontsize=7
+            )
+        if name in chosen:
+            sel = [p for p in pts if p[0] == chosen[name]]
+            if sel:
+                ax.plot(
+                    sel[0][2],
+                    100 * sel[0][1],
+                    "*",
+                    ms=14,
+                    color=f"C{i}",
+                    label=f"{name} calibrated",
+                )
+    for j, (name, (rate, cost)) in enumerate(references.items()):
+        ax.plot(cost, 100 * rate, "s", color=f"C{len(curves) + j}", label=name)
+    ax.axhline(100 * target, color="k", ls="--", lw=1, label=f"target {100 * target:g} %")
+    ax.set_xlabel("mean band-phase cost (t ≥ band start) [-]")
+    ax.set_ylabel("step violation rate [%]")
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="best", fontsize=8)
     return fig

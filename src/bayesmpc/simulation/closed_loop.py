@@ -54,6 +54,8 @@ def simulate(
     times = dt * np.arange(steps + 1)
     solve_time, iters, slack = np.zeros(steps), np.zeros(steps, dtype=int), np.zeros(steps)
     success = np.ones(steps, dtype=bool)
+    pred, pred_std = np.full((steps, nx), np.nan), np.full((steps, nx), np.nan)
+    slack_next = np.full(steps, np.nan)
     status: list[str] = []
     xs[0] = x
     for k in tqdm(range(steps), disable=not progress, desc="closed loop", leave=False):
@@ -65,6 +67,11 @@ def simulate(
             solve_time[k], iters[k] = stats.solve_time_s, stats.iterations
             success[k], slack[k] = stats.success, stats.slack_max
             status.append(stats.status)
+            slack_next[k] = getattr(stats, "slack_next", np.nan)
+            for store, name in ((pred, "predicted_next"), (pred_std, "predicted_next_std")):
+                value = np.asarray(getattr(stats, name, ()), dtype=float)
+                if value.shape == (nx,):
+                    store[k] = value
         x = np.array(plant(x, u, p)).ravel() + noise[k]
         if lower is not None:
             x = np.maximum(x, lower)
@@ -90,4 +97,7 @@ def simulate(
         param_names=pn,
         status=tuple(status),
         metadata=dict(metadata or {}),
+        predicted_next=pred,
+        predicted_next_std=pred_std,
+        slack_next=slack_next,
     )

@@ -8,6 +8,9 @@ from typing import Any
 
 import numpy as np
 
+_ARRAYS = ("t", "x", "u", "p", "solve_time_s", "success", "iterations", "slack_max")
+_DIAGNOSTICS = ("predicted_next", "predicted_next_std", "slack_next")
+
 
 @dataclass(frozen=True)
 class Trajectory:
@@ -31,11 +34,25 @@ class Trajectory:
     param_names: tuple[str, ...]
     status: tuple[str, ...] = ()
     metadata: dict[str, Any] = field(default_factory=dict)
+    predicted_next: np.ndarray | None = None
+    predicted_next_std: np.ndarray | None = None
+    slack_next: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = self.u.shape[0]
         if self.x.shape[0] != n + 1 or self.t.shape[0] != n + 1:
             raise ValueError(f"x and t need {n + 1} rows for {n} inputs, got {self.x.shape[0]}")
+        nx = self.x.shape[1]
+        for name, shape in (
+            ("predicted_next", (n, nx)),
+            ("predicted_next_std", (n, nx)),
+            ("slack_next", (n,)),
+        ):
+            value = getattr(self, name)
+            value = np.full(shape, np.nan) if value is None else np.asarray(value, float)
+            if value.shape != shape:
+                raise ValueError(f"{name} must have shape {shape}, got {value.shape}")
+            object.__setattr__(self, name, value)
 
     @property
     def n_steps(self) -> int:
@@ -76,10 +93,7 @@ class Trajectory:
         """Save to ``<path>.json`` + ``<path>.npz``."""
         from bayesmpc.io import save_artifact
 
-        arrays = {
-            k: getattr(self, k)
-            for k in ("t", "x", "u", "p", "solve_time_s", "success", "iterations", "slack_max")
-        }
+        arrays = {k: getattr(self, k) for k in (*_ARRAYS, *_DIAGNOSTICS)}
         meta = {
             "state_names": list(self.state_names),
             "input_names": list(self.input_names),
@@ -96,7 +110,8 @@ class Trajectory:
 
         meta, arrays = load_artifact(path, "trajectory")
         return cls(
-            **arrays,
+            **{k: arrays[k] for k in _ARRAYS},
+            **{k: arrays[k] for k in _DIAGNOSTICS if k in arrays},
             state_names=tuple(meta["state_names"]),
             input_names=tuple(meta["input_names"]),
             param_names=tuple(meta["param_names"]),

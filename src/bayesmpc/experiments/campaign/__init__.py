@@ -24,7 +24,7 @@ The modules, one concept each:
     :func:`run_campaign` (validation, planning, resume) and the ``bayesmpc campaign``
     command.
 ``constants``
-    The target rate, the confidence level, the file layout and the episode type.
+    The confidence level, the file layout and the episode type.
 """
 
 from __future__ import annotations
@@ -34,7 +34,6 @@ from bayesmpc.experiments.campaign.constants import (
     CONFIDENCE,
     RUNS_FILE,
     SUMMARY_FILE,
-    TARGET_RATE,
     EpisodeFn,
 )
 from bayesmpc.experiments.campaign.engine import (
@@ -86,7 +85,6 @@ __all__ = [
     "MAX_ROUNDS",
     "RUNS_FILE",
     "SUMMARY_FILE",
-    "TARGET_RATE",
     "TASK_RETRIES",
     "WORKER_ENV",
     "CampaignIncompleteError",

@@ -5,8 +5,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-TARGET_RATE = 0.01
-"""Target violation rate of the biomass band (chance constraint 0.99 per step)."""
 CONFIDENCE = 0.95
 CAMPAIGN_DIR = "campaign"
 RUNS_FILE = "runs.jsonl"

@@ -1,10 +1,13 @@
-"""Binomial proportions with 95 % Wilson score and Clopper–Pearson (exact) intervals."""
+"""Binomial proportions with 95 % Wilson score and Clopper–Pearson (exact) intervals,
+and a run-level (cluster) bootstrap interval for rates pooled over correlated steps."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from scipy import stats
 
 from bayesmpc.experiments.campaign.constants import CONFIDENCE
@@ -51,3 +54,38 @@ def proportion(k: int, n: int, confidence: float = CONFIDENCE) -> dict[str, Any]
         "wilson": list(wilson_interval(k, n, confidence)),
         "clopper_pearson": list(clopper_pearson_interval(k, n, confidence)),
     }
+
+
+BOOTSTRAP_SAMPLES = 10_000
+BOOTSTRAP_SEED = 20_240_101
+
+
+def run_bootstrap_interval(
+    counts: Sequence[int],
+    totals: Sequence[int],
+    confidence: float = CONFIDENCE,
+    samples: int = BOOTSTRAP_SAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float] | None:
+    """Percentile bootstrap over runs of the pooled rate ``Σ counts / Σ totals``.
+
+    Steps within one closed loop are correlated (a violation tends to last several
+    steps), so intervals that treat steps as independent are too narrow. Resampling
+    whole runs (a cluster bootstrap) keeps each run's correlation intact. Seeded, so
+    the same counts give the same interval; ``None`` if no run has steps.
+    """
+    k = np.asarray(counts, dtype=float)
+    n = np.asarray(totals, dtype=float)
+    if k.shape != n.shape or k.ndim != 1:
+        raise ValueError(f"counts and totals must be 1-D of one length, got {k.shape}, {n.shape}")
+    if np.any(k < 0) or np.any(k > n):
+        raise ValueError("counts must satisfy 0 <= counts <= totals")
+    if n.sum() == 0:
+        return None
+    check_int("samples", samples, minimum=1)
+    idx = np.random.default_rng(seed).integers(0, k.size, size=(samples, k.size))
+    num, den = k[idx].sum(axis=1), n[idx].sum(axis=1)
+    rates = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+    alpha = 1 - confidence
+    lo, hi = np.quantile(rates, [alpha / 2, 1 - alpha / 2])
+    return float(lo), float(hi)

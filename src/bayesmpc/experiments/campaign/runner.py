@@ -21,8 +21,6 @@ from bayesmpc.experiments.campaign.constants import (
     CAMPAIGN_DIR,
     CONFIDENCE,
     RUNS_FILE,
-    SUMMARY_FILE,
-    TARGET_RATE,
     EpisodeFn,
 )
 from bayesmpc.experiments.campaign.engine import (
@@ -133,10 +131,15 @@ class _Plan:
     payload: ModelPayload
     episode_fn: EpisodeFn
     fingerprint: str
+    name: str = CAMPAIGN_DIR
 
     @property
     def runs_path(self) -> Path:
-        return self.run_dir / CAMPAIGN_DIR / RUNS_FILE
+        return self.run_dir / self.name / RUNS_FILE
+
+    @property
+    def summary_path(self) -> Path:
+        return self.run_dir / f"{self.name}.json"
 
     @property
     def wanted(self) -> list[tuple[str, int]]:
@@ -153,8 +156,10 @@ def _plan(
     scheduler: str | None,
     config: CaseStudyConfig | None,
     episode_fn: EpisodeFn | None,
+    name: str = CAMPAIGN_DIR,
 ) -> _Plan:
     run_dir = _validate(run_dir, runs, workers, seed, scheduler)
+    _check_name(name)
     config = config if config is not None else CaseStudyConfig()
     if not isinstance(config, CaseStudyConfig):
         raise TypeError(f"config must be a CaseStudyConfig, got {type(config).__name__}")
@@ -165,7 +170,17 @@ def _plan(
     names = _check_controllers(controllers, config, payload, run_dir)
     config_dict = config.to_dict()
     fingerprint = campaign_fingerprint(config_dict, payload.digest, episode_fn)
-    return _Plan(run_dir, runs, names, seed, config, config_dict, payload, episode_fn, fingerprint)
+    return _Plan(
+        run_dir, runs, names, seed, config, config_dict, payload, episode_fn, fingerprint, name
+    )
+
+
+def _check_name(name: str) -> None:
+    parts = Path(name).parts if isinstance(name, str) else ()
+    if not parts or Path(name).is_absolute() or ".." in parts:
+        raise ValueError(
+            f"name must be a relative path inside the run directory (e.g. 'campaign'), got {name!r}"
+        )
 
 
 def run_campaign(
@@ -178,17 +193,22 @@ def run_campaign(
     config: CaseStudyConfig | None = None,
     progress: bool = True,
     episode_fn: EpisodeFn | None = None,
+    name: str = CAMPAIGN_DIR,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) a campaign and write ``run_dir/campaign.json`` and its figure.
+    """Run (or resume) a campaign and write ``run_dir/<name>.json`` and its figure.
 
     ``runs`` closed loops (run indices ``0..runs-1``) per controller (``None``: the
     configured ones; a comma-separated string is accepted); ``workers`` local worker
     processes unless ``scheduler`` (an address) names an existing cluster.
     ``episode_fn`` replaces the closed-loop episode (tests, synthetic benchmarks); it
-    must be importable on the workers. Returns the summary written to ``campaign.json``.
+    must be importable on the workers. ``name`` (default ``campaign``) names the summary
+    ``run_dir/<name>.json`` and the folder ``run_dir/<name>/`` of the runs file and the
+    figure. ``extra`` entries are added to the summary (e.g. the calibration used).
+    Returns the summary written.
     Raises :class:`CampaignIncompleteError` if some runs failed (the others are recorded).
     """
-    plan = _plan(run_dir, runs, controllers, seed, workers, scheduler, config, episode_fn)
+    plan = _plan(run_dir, runs, controllers, seed, workers, scheduler, config, episode_fn, name)
     records = read_runs(plan.runs_path)
     done = dict(finished_runs(records, seed, plan.fingerprint))
     stale = sum(r.get("seed") == seed and r.get("fingerprint") != plan.fingerprint for r in records)
@@ -208,7 +228,7 @@ def run_campaign(
         "seed": seed,
         "runs": runs,
         "controllers": list(plan.controllers),
-        "target_violation_rate": TARGET_RATE,
+        "target_violation_rate": _closed_loop_settings(plan.config).target_rate,
         "confidence": CONFIDENCE,
         "intervals": INTERVALS_DOC,
         "wall_time_s": time.perf_counter() - tic,
@@ -220,15 +240,19 @@ def run_campaign(
         "episode": _episode_name(plan.episode_fn),
         "fingerprint": plan.fingerprint,
         "models": plan.payload.kind_digests,
-        "runs_file": f"{CAMPAIGN_DIR}/{RUNS_FILE}",
+        "runs_file": f"{plan.name}/{RUNS_FILE}",
         "results": {
-            c: summarize_controller([done[run_key(c, i)]["result"] for i in range(runs)])
+            c: summarize_controller(
+                [done[run_key(c, i)]["result"] for i in range(runs)],
+                target=_closed_loop_settings(plan.config).target_rate,
+            )
             for c in plan.controllers
         },
         "config": plan.config_dict,
+        **(extra or {}),
     }
-    summary["figures"] = _write_figure(plan.run_dir, summary, done, plan.config)
-    write_json(plan.run_dir / SUMMARY_FILE, summary)
+    summary["figures"] = _write_figure(plan.run_dir, summary, done, plan.config, plan.name)
+    write_json(plan.summary_path, summary)
     return summary
 
 
@@ -236,9 +260,23 @@ def run_campaign(
 
 
 def cli_main(args: argparse.Namespace) -> int:
-    """``bayesmpc campaign``: run or resume a campaign and print the per-controller table."""
+    """``bayesmpc campaign``: run or resume a campaign and print the per-controller table.
+
+    With ``RUN/calibration.json`` present the calibrated back-off multipliers are used
+    (unless ``--no-calibration``) and the calibration seed is refused.
+    """
+    from bayesmpc.experiments.calibration import apply_calibration
     from bayesmpc.experiments.config import load_config
 
+    config = load_config(args.config)
+    calibration = None
+    if not getattr(args, "no_calibration", False):
+        config, calibration = apply_calibration(args.run, config)
+    if calibration is not None and args.seed == calibration["seed"]:
+        raise ValueError(
+            f"--seed {args.seed} is the calibration seed of {Path(args.run) / calibration['file']}; "
+            "an evaluation campaign needs a seed whose runs were not used to calibrate"
+        )
     summary = run_campaign(
         args.run,
         args.runs,
@@ -246,9 +284,12 @@ def cli_main(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
         scheduler=args.scheduler,
-        config=load_config(args.config),
+        config=config,
         progress=not getattr(args, "quiet", False),
+        name=getattr(args, "name", CAMPAIGN_DIR),
+        extra={"calibration": calibration},
     )
     print(format_summary(summary))
-    print(f"wrote {Path(args.run) / SUMMARY_FILE} and {Path(args.run) / CAMPAIGN_DIR}/")
+    name = getattr(args, "name", CAMPAIGN_DIR)
+    print(f"wrote {Path(args.run) / f'{name}.json'} and {Path(args.run) / name}/")
     return 0

@@ -18,10 +18,21 @@ from typing import Any
 
 import numpy as np
 
-from bayesmpc.experiments.campaign.constants import CAMPAIGN_DIR, TARGET_RATE
-from bayesmpc.experiments.campaign.intervals import proportion
+from bayesmpc.experiments.campaign.constants import CAMPAIGN_DIR
+from bayesmpc.experiments.campaign.intervals import proportion, run_bootstrap_interval
 from bayesmpc.experiments.campaign.runlog import run_key
 from bayesmpc.experiments.config import CaseStudyConfig
+from bayesmpc.simulation.diagnosis import calibration_summary, merge_counts
+
+DIAGNOSIS_KEYS = (
+    "violations_lower",
+    "violations_upper",
+    "planned_lower",
+    "planned_upper",
+    "unplanned_lower",
+    "unplanned_upper",
+    "planned_steps",
+)
 
 
 def _values(results: Sequence[Mapping[str, Any]], field: str) -> np.ndarray:
@@ -33,15 +44,25 @@ def _stat(fn: Callable[[np.ndarray], Any], values: np.ndarray) -> float | None:
     return float(fn(values)) if values.size else None
 
 
-def summarize_controller(
-    results: Sequence[Mapping[str, Any]], target: float = TARGET_RATE
-) -> dict[str, Any]:
-    """Aggregate the episode results of one controller (units: mg/L, ms, s)."""
+def summarize_controller(results: Sequence[Mapping[str, Any]], target: float) -> dict[str, Any]:
+    """Aggregate the episode results of one controller (units: mg/L, ms, s).
+
+    ``target`` is the promised step violation rate ``1 − p``.
+    """
     n_runs = len(results)
     violations = [int(r["violations"]) for r in results]
     counted = [int(r.get("n_band_steps", r["n_steps"])) for r in results]
     total_steps = sum(counted)
     step = proportion(min(sum(violations), total_steps), total_steps)
+    step["run_bootstrap"] = (
+        None
+        if total_steps == 0
+        else list(
+            run_bootstrap_interval(
+                [min(v, c) for v, c in zip(violations, counted, strict=True)], counted
+            )
+        )
+    )
     runs_violated = sum(v > 0 for v in violations)
     max_violation = _values(results, "max_violation")
     median_ms, p90_ms = _values(results, "median_step_ms"), _values(results, "p90_step_ms")
@@ -52,12 +73,20 @@ def summarize_controller(
         "n_steps": int(sum(int(r["n_steps"]) for r in results)),
         "step_violation_rate": step,
         "run_violation_rate": proportion(runs_violated, n_runs),
-        "target_met": None if step["n"] == 0 else bool(step["clopper_pearson"][1] <= target),
+        "target": target,
+        "target_met": None if step["n"] == 0 else bool(step["estimate"] <= target),
+        "run_level_upper_within_target": (
+            None if step["n"] == 0 else bool(step["run_bootstrap"][1] <= target)
+        ),
         "max_violation_mg_L": {
             "mean": _stat(np.mean, max_violation),
             "worst": _stat(np.max, max_violation),
         },
         "cost": {"mean": _stat(np.mean, cost), "std": _stat(np.std, cost)},
+        "band_cost": {
+            "mean": _stat(np.mean, _values(results, "band_cost")),
+            "std": _stat(np.std, _values(results, "band_cost")),
+        },
         "step_time_ms": {
             "median_of_medians": _stat(np.median, median_ms),
             "p90_median": _stat(np.median, p90_ms),
@@ -67,7 +96,38 @@ def summarize_controller(
         "failures": int(sum(failures)),
         "runs_with_failures": int(sum(f > 0 for f in failures)),
         "soft_slack_max": _stat(np.max, _values(results, "soft_slack_max")),
+        "diagnosis": _diagnosis(results, counted),
     }
+
+
+def _diagnosis(
+    results: Sequence[Mapping[str, Any]], counted: Sequence[int]
+) -> dict[str, Any] | None:
+    """Violations by edge and planned/unplanned, and the z calibration, over all runs.
+
+    ``unplanned_rate`` is the chance constraint's own test: unplanned violations over the
+    band steps whose plan kept the tightened band (no slack at the first stage).
+    """
+    if not results or not all(k in r for r in results for k in DIAGNOSIS_KEYS):
+        return None
+    out: dict[str, Any] = {k: int(sum(int(r[k]) for r in results)) for k in DIAGNOSIS_KEYS}
+    unplanned = [int(r["unplanned_lower"]) + int(r["unplanned_upper"]) for r in results]
+    feasible = [max(c - int(r["planned_steps"]), 0) for r, c in zip(results, counted, strict=True)]
+    rate = proportion(min(sum(unplanned), sum(feasible)), sum(feasible))
+    rate["run_bootstrap"] = (
+        None
+        if sum(feasible) == 0
+        else list(
+            run_bootstrap_interval(
+                [min(u, f) for u, f in zip(unplanned, feasible, strict=True)], feasible
+            )
+        )
+    )
+    out["unplanned_rate"] = rate
+    out["planned_step_fraction"] = out["planned_steps"] / max(sum(counted), 1)
+    parts = [r["z_calibration"] for r in results if r.get("z_calibration")]
+    out["z_calibration"] = calibration_summary(merge_counts(parts)) if parts else {"n": 0}
+    return out
 
 
 INTERVALS_DOC = (
@@ -77,7 +137,10 @@ INTERVALS_DOC = (
     "the band applies (n_band_steps if the episode reports it, else n_steps) over all "
     "runs and treats them as independent (optimistic: steps within a run are correlated);"
     " run_violation_rate counts runs with any violation. "
-    "target_met: Clopper-Pearson upper bound of the step rate <= target."
+    "run_bootstrap: 95 % percentile bootstrap over runs (resampling whole closed loops) of "
+    "the pooled step rate, which respects the correlation of steps within a run. "
+    "target_met: the step rate's estimate <= target (1 - probability); "
+    "run_level_upper_within_target: the run_bootstrap upper bound <= target."
 )
 
 
@@ -142,8 +205,9 @@ def _write_figure(
     summary: Mapping[str, Any],
     done: Mapping[str, Mapping[str, Any]],
     config: CaseStudyConfig,
+    name: str = CAMPAIGN_DIR,
 ) -> list[str]:
-    """Violation rates and X spread near the lower band edge: PNG + SVG in campaign/."""
+    """Violation rates and X spread near the lower band edge: PNG + SVG in ``<name>/``."""
     import matplotlib.pyplot as plt
 
     from bayesmpc.report.figures import campaign_figure
@@ -168,12 +232,13 @@ def _write_figure(
         {c: a[:, :n][:, window] for c, a in X.items()},
         t[window],
         funnel_bounds(config.wwtp, t[window])[0],
-        target=TARGET_RATE,
+        target=summary["target_violation_rate"],
     )
-    stem = run_dir / CAMPAIGN_DIR / "campaign"
+    stem = run_dir / name / "campaign"
+    stem.parent.mkdir(parents=True, exist_ok=True)
     paths = []
     for ext in ("png", "svg"):
         fig.savefig(f"{stem}.{ext}")
-        paths.append(f"{CAMPAIGN_DIR}/campaign.{ext}")
+        paths.append(f"{name}/campaign.{ext}")
     plt.close(fig)
     return paths
