@@ -81,3 +81,37 @@ def calls(marker_dir: str | os.PathLike) -> list[tuple[str, int]]:
         name, run, _ = p.name.split("__")
         out.append((name, int(run)))
     return sorted(out)
+
+
+def gamma_episode(
+    name: str, models: dict[str, Any], config_dict: dict[str, Any], seed: int, run: int
+) -> dict[str, Any]:
+    """A cheap episode whose unplanned violation rate falls with the back-off multiplier.
+
+    rate(γ) = 4 % · (1 − γ/2) on 100 band steps, none planned: the target 1 % is met
+    from γ = 1.5 on (by the estimate).
+    """
+    gamma = float(config_dict["closed_loop"]["backoff_multiplier"])
+    k = int(round(100 * max(0.04 * (1 - gamma / 2), 0.0)))
+    return {
+        "violations": k,
+        "max_violation": 1.0 if k else 0.0,
+        "cost": 100.0 - gamma,
+        "band_cost": 50.0 + 10.0 * gamma,
+        "total_time_s": 0.1,
+        "median_step_ms": 1.0,
+        "p90_step_ms": 2.0,
+        "failures": 0,
+        "soft_slack_max": 0.0,
+        "n_steps": 200,
+        "n_band_steps": 100,
+        "violations_lower": k,
+        "violations_upper": 0,
+        "planned_lower": 0,
+        "planned_upper": 0,
+        "unplanned_lower": k,
+        "unplanned_upper": 0,
+        "planned_steps": 0,
+        "z_calibration": {"n": 0, "sum_z": 0.0, "sum_z2": 0.0, "pit_counts": [0] * 10},
+        "X_near_edge": [1000.0] * 201,
+    }

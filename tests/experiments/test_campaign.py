@@ -345,3 +345,110 @@ def test_run_dir_without_models_is_rejected(tmp_path):
         run_campaign(tmp_path, 2, "nominal,hybrid-gp", seed=0, progress=False)
     with pytest.raises(NotADirectoryError, match="run_dir"):
         run_campaign(tmp_path / "missing", 2, None, seed=0, progress=False)
+
+
+# ------------------------------------------------------------------ calibration
+
+
+def test_calibration_bisects_to_the_smallest_gamma_meeting_the_target(run_dir, tmp_path, cluster):
+    from bayesmpc.experiments.calibration import (
+        CALIBRATION_FILE,
+        CalibrationSettings,
+        apply_calibration,
+        calibrate,
+    )
+    from bayesmpc.experiments.campaign.runner import cli_main
+    from tests.experiments.fake_episode import gamma_episode
+
+    shutil.copytree(run_dir, tmp_path / "run")
+    cal = CalibrationSettings(
+        seed=5, runs=3, grid=(0.0, 1.0, 2.0), refine=2, bound="estimate", reference=()
+    )
+    config = CaseStudyConfig().replace(calibration=cal)
+    record = calibrate(
+        tmp_path / "run",
+        ("smpc-gp",),
+        config,
+        scheduler=cluster.scheduler_address,
+        progress=False,
+        episode_fn=gamma_episode,
+    )
+    c = record["controllers"]["smpc-gp"]
+    # rate(γ) = 4 % (1 − γ/2): grid 0, 1, 2 → first at 2; bisect 1.5 (meets), 1.25 (not)
+    assert c["achieved"] and c["gamma"] == 1.5
+    assert [e["gamma"] for e in c["evaluations"]] == [0.0, 1.0, 1.25, 1.5, 2.0]
+    assert (tmp_path / "run" / CALIBRATION_FILE).is_file()
+    assert (tmp_path / "run" / "calibration" / "tradeoff.png").is_file()
+    calibrated, info = apply_calibration(tmp_path / "run", CaseStudyConfig())
+    assert calibrated.closed_loop.multiplier("smpc-gp") == 1.5
+    assert calibrated.closed_loop.multiplier("smpc-bnn") == 1.0  # not calibrated: the setting
+    assert info["seed"] == 5
+    # an evaluation campaign refuses the calibration seed
+    args = type("Args", (), {})()
+    args.run, args.runs, args.controllers, args.seed = tmp_path / "run", 1, "smpc-gp", 5
+    args.workers, args.scheduler, args.config, args.quiet = 1, cluster.scheduler_address, None, True
+    with pytest.raises(ValueError, match="calibration seed"):
+        cli_main(args)
+
+
+def test_calibration_rejects_controllers_without_back_offs(run_dir):
+    from bayesmpc.experiments.calibration import calibrate
+
+    with pytest.raises(ValueError, match="smpc"):
+        calibrate(run_dir, ("hybrid-gp",))
+
+
+def test_campaign_target_follows_the_probability(run_dir, tmp_path, cluster):
+    shutil.copytree(run_dir, tmp_path / "run")
+    config = CaseStudyConfig()
+    config = config.replace(closed_loop=config.closed_loop.replace(probability=0.95))
+    summary = run_campaign(
+        tmp_path / "run",
+        2,
+        ["nominal"],
+        seed=3,
+        scheduler=cluster.scheduler_address,
+        config=config,
+        progress=False,
+        episode_fn=fake_episode,
+    )
+    assert summary["target_violation_rate"] == pytest.approx(0.05)
+    assert summary["results"]["nominal"]["target"] == pytest.approx(0.05)
+
+
+@pytest.mark.slow
+def test_real_closed_loop_episode_in_a_campaign(run_dir, tmp_path, cluster):
+    """The default episode end to end on the cluster: a short band phase, two runs."""
+    shutil.copytree(run_dir, tmp_path / "run")
+    config = CaseStudyConfig()
+    cl = config.closed_loop.replace(days=31.0, horizon=8, jit=True)
+    config = config.replace(closed_loop=cl)
+    summary = run_campaign(
+        tmp_path / "run",
+        2,
+        ["smpc-gp", "clairvoyant"],
+        seed=4,
+        scheduler=cluster.scheduler_address,
+        config=config,
+        progress=False,
+    )
+    for name in ("smpc-gp", "clairvoyant"):
+        r = summary["results"][name]
+        assert r["n_runs"] == 2 and r["failures"] == 0
+        assert r["step_violation_rate"]["n"] == 2 * 9  # t_{k+1} = 30, 30.125, .., 31 d
+        d = r["diagnosis"]
+        assert d["violations_lower"] + d["violations_upper"] == r["step_violation_rate"]["k"]
+    z = summary["results"]["smpc-gp"]["diagnosis"]["z_calibration"]
+    assert z["n"] == 18 and 0.0 <= z["coverage_90"] <= 1.0
+    assert summary["results"]["clairvoyant"]["diagnosis"]["z_calibration"] == {"n": 0}
+
+
+def test_run_bootstrap_interval():
+    from bayesmpc.experiments.campaign.intervals import run_bootstrap_interval
+
+    assert run_bootstrap_interval([2, 2, 2], [100, 100, 100]) == (0.02, 0.02)  # no spread
+    lo, hi = run_bootstrap_interval([0] * 9 + [50], [100] * 10)  # one bad run of ten
+    assert lo == 0.0 and 0.1 < hi < 0.2
+    assert run_bootstrap_interval([0], [0]) is None
+    with pytest.raises(ValueError, match="counts"):
+        run_bootstrap_interval([3], [2])
