@@ -92,7 +92,7 @@ def gamma_episode(
     from γ = 1.5 on (by the estimate).
     """
     gamma = float(config_dict["closed_loop"]["backoff_multiplier"])
-    k = int(round(100 * max(0.04 * (1 - gamma / 2), 0.0)))
+    k = round(100 * max(0.04 * (1 - gamma / 2), 0.0))
     return {
         "violations": k,
         "max_violation": 1.0 if k else 0.0,
