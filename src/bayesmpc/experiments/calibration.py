@@ -219,7 +219,8 @@ def _tradeoff_figure(run_dir: Path, record: dict[str, Any]) -> list[str]:
 
     curves = {
         name: [
-            (e["gamma"], e["step_violation_rate"], e["band_cost_mean"]) for e in c["evaluations"]
+            (e["gamma"], e["step_violation_rate"], e["band_cost_mean"], e["unplanned_rate"])
+            for e in c["evaluations"]
         ]
         for name, c in record["controllers"].items()
     }

@@ -351,45 +351,54 @@ def step_response_figure(
 
 
 def tradeoff_figure(
-    curves: Mapping[str, Sequence[tuple[float, float, float]]],
+    curves: Mapping[str, Sequence[tuple[float, float, float, float | None]]],
     chosen: Mapping[str, float],
     references: Mapping[str, tuple[float, float]],
     target: float,
 ):
-    """The price of safety: step violation rate against the band-phase cost.
+    """The price of safety, and what the back-off multiplier controls.
 
-    ``curves[name]`` holds ``(gamma, rate, cost)`` per evaluated back-off multiplier
-    (rate a fraction, cost the mean realized band-phase stage cost);
-    ``chosen[name]`` marks the calibrated gamma; ``references[name] = (rate, cost)``
-    adds single points (e.g. the hybrid MPC); ``target`` is 1 - p.
+    ``curves[name]`` holds ``(gamma, step_rate, cost, unplanned_rate)`` per evaluated
+    back-off multiplier (rates as fractions; cost the mean realized band-phase stage
+    cost); ``chosen[name]`` marks the calibrated gamma; ``references[name] = (rate,
+    cost)`` adds single points (e.g. the hybrid MPC); ``target`` is 1 - p. Left: step
+    violation rate against band-phase cost. Right: step and unplanned violation rates
+    against gamma.
     """
-    fig, ax = styled_figure(1, 1, figsize=(6.4, 4.4))
+    fig, (ax, ax_g) = styled_figure(1, 2, figsize=(11.5, 4.4))
     for i, (name, points) in enumerate(curves.items()):
-        pts = sorted(points)
+        pts = sorted(points, key=lambda p: p[0])
         g = [p[0] for p in pts]
         rate = [100 * p[1] for p in pts]
         cost = [p[2] for p in pts]
+        unplanned = [float("nan") if p[3] is None else 100 * p[3] for p in pts]
         ax.plot(cost, rate, "o-", color=f"C{i}", label=name)
         for gi, ci, ri in zip(g, cost, rate, strict=True):
             ax.annotate(
                 f"γ={gi:g}", (ci, ri), textcoords="offset points", xytext=(4, 4), fontsize=7
             )
-        if name in chosen:
-            sel = [p for p in pts if p[0] == chosen[name]]
-            if sel:
-                ax.plot(
-                    sel[0][2],
-                    100 * sel[0][1],
-                    "*",
-                    ms=14,
-                    color=f"C{i}",
-                    label=f"{name} calibrated",
-                )
+        ax_g.plot(g, rate, "o-", color=f"C{i}", label=f"{name}: all violations")
+        ax_g.plot(
+            g,
+            unplanned,
+            "o--",
+            color=f"C{i}",
+            label=f"{name}: unplanned (steps with a feasible plan)",
+        )
+        sel = [p for p in pts if p[0] == chosen.get(name)]
+        if sel:
+            ax.plot(
+                sel[0][2], 100 * sel[0][1], "*", ms=14, color=f"C{i}", label=f"{name} calibrated"
+            )
+            ax_g.axvline(sel[0][0], color=f"C{i}", lw=0.8, ls=":")
     for j, (name, (rate, cost)) in enumerate(references.items()):
         ax.plot(cost, 100 * rate, "s", color=f"C{len(curves) + j}", label=name)
-    ax.axhline(100 * target, color="k", ls="--", lw=1, label=f"target {100 * target:g} %")
+    for a in (ax, ax_g):
+        a.axhline(100 * target, color="k", ls="--", lw=1, label=f"target {100 * target:g} %")
+        a.set_ylim(bottom=0)
+        a.legend(loc="best", fontsize=7)
     ax.set_xlabel("mean band-phase cost (t ≥ band start) [-]")
     ax.set_ylabel("step violation rate [%]")
-    ax.set_ylim(bottom=0)
-    ax.legend(loc="best", fontsize=8)
+    ax_g.set_xlabel("back-off multiplier γ [-]")
+    ax_g.set_ylabel("violation rate [%]")
     return fig

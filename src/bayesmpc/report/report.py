@@ -256,6 +256,19 @@ def _system_label(name: str) -> str:
     return {"plant": "true plant", "nominal": "nominal model"}.get(name, name)
 
 
+def _planned_split(r: Mapping[str, Any]) -> str:
+    """``planned / unplanned`` violations, or ``?`` for results without the diagnosis."""
+    if "planned_lower" not in r:
+        return "?"
+    planned = r["planned_lower"] + r["planned_upper"]
+    return f"{planned} / {r['unplanned_lower'] + r['unplanned_upper']}"
+
+
+def _z_coverage(r: Mapping[str, Any]) -> str:
+    z = r.get("z_calibration") or {}
+    return _fixed(z["inside_90"] / z["n"], 2) if z.get("n") else "–"
+
+
 def _closed_loop_table(cl: Mapping[str, Any]) -> Table:
     rows = []
     for name, r in cl.items():
@@ -263,8 +276,11 @@ def _closed_loop_table(cl: Mapping[str, Any]) -> Table:
             [
                 name,
                 f"{r['violations']} / {r.get('n_band_steps', '?')}",
+                _planned_split(r),
                 _fixed(r["max_violation"], 2),
+                _z_coverage(r),
                 fmt(r["cost"]),
+                fmt(r.get("band_cost")),
                 _fixed(r["median_step_ms"]),
                 _fixed(r["p90_step_ms"]),
                 _fixed(r["total_time_s"]),
@@ -272,20 +288,25 @@ def _closed_loop_table(cl: Mapping[str, Any]) -> Table:
             ]
         )
     return Table(
-        "Closed loop: band violations (steps outside the band / steps with the band active), "
-        "realized cost and solver time",
+        "Closed loop: band violations (steps outside the band / steps with the band active; "
+        "planned: the plan already used slack at its first stage, unplanned: it did not), "
+        "coverage of X by the one-step 90 % prediction interval, realized cost (whole run "
+        "and band phase) and solver time",
         [
             "controller",
             "violations",
+            "planned / unplanned",
             "max violation [mg/L]",
+            "90 % coverage of X",
             "cost",
+            "band-phase cost",
             "median step [ms]",
             "p90 step [ms]",
             "total solver [s]",
             "failed solves",
         ],
         rows,
-        [False, True, True, True, True, True, True, True],
+        [False, True, True, True, True, True, True, True, True, True, True],
     )
 
 

@@ -145,16 +145,17 @@ INTERVALS_DOC = (
 
 
 def format_summary(summary: Mapping[str, Any]) -> str:
-    """A plain-text table of the per-controller results."""
+    """A plain-text table of the per-controller results (rates in %)."""
     head = (
-        f"{'controller':<16}{'runs':>5}  {'step viol. [%] (95 % Wilson)':<30}"
-        f"{'runs viol. [%]':>15}{'worst [mg/L]':>14}{'mean cost':>12}{'med. step [ms]':>16}"
+        f"{'controller':<16}{'runs':>5}  {'step viol. [%] (run-level 95 %)':<32}"
+        f"{'planned [%]':>12}{'unplanned [%] (CP 95 %)':>26}{'runs viol. [%]':>15}"
+        f"{'band cost':>11}{'med. step [ms]':>16}"
     )
     lines = [
         f"campaign: {summary['runs']} runs x {len(summary['controllers'])} controllers, "
         f"seed {summary['seed']}, {summary['n_workers']} workers ({summary['scheduler']}), "
         f"{summary['computed_runs']} computed, {summary['resumed_runs']} resumed, "
-        f"{summary['wall_time_s']:.1f} s",
+        f"{summary['wall_time_s']:.1f} s; target {100 * summary['target_violation_rate']:g} %",
         head,
     ]
     if summary.get("stale_records"):
@@ -164,18 +165,29 @@ def format_summary(summary: Mapping[str, Any]) -> str:
             "this seed but another configuration, models or episode were not reused",
         )
     for name, r in summary["results"].items():
-        s, w = r["step_violation_rate"], r["step_violation_rate"]["wilson"]
-        interval = (
+        s = r["step_violation_rate"]
+        boot = s.get("run_bootstrap")
+        step = (
             "no band steps"
-            if w is None
-            else f"{100 * s['estimate']:.2f} [{100 * w[0]:.2f}, {100 * w[1]:.2f}]"
+            if s["estimate"] is None
+            else f"{100 * s['estimate']:.2f}"
+            + (f" [{100 * boot[0]:.2f}, {100 * boot[1]:.2f}]" if boot else "")
         )
-        worst = r["max_violation_mg_L"]["worst"]
-        cost, med = r["cost"]["mean"], r["step_time_ms"]["median_of_medians"]
+        d = r.get("diagnosis") or {}
+        u = d.get("unplanned_rate") or {}
+        planned = d.get("planned_step_fraction")
+        unplanned = (
+            f"{100 * u['estimate']:.2f} [{100 * u['clopper_pearson'][0]:.2f}, "
+            f"{100 * u['clopper_pearson'][1]:.2f}]"
+            if u.get("estimate") is not None
+            else "-"
+        )
         lines.append(
-            f"{name:<16}{r['n_runs']:>5}  {interval:<30}"
+            f"{name:<16}{r['n_runs']:>5}  {step:<32}"
+            f"{_fmt(None if planned is None else 100 * planned, '.2f'):>12}{unplanned:>26}"
             f"{100 * r['run_violation_rate']['estimate']:>15.1f}"
-            f"{_fmt(worst, '.2f'):>14}{_fmt(cost, '.4g'):>12}{_fmt(med, '.2f'):>16}"
+            f"{_fmt(r.get('band_cost', {}).get('mean'), '.3g'):>11}"
+            f"{_fmt(r['step_time_ms']['median_of_medians'], '.2f'):>16}"
         )
     return "\n".join(lines)
 

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The campaigns of docs/chance-constraints.md, in order. RUN holds the default data and models:
+#   bayesmpc generate-data --out RUN && bayesmpc train --data RUN --model gp,bnn
+set -euo pipefail
+RUN=${1:?usage: docs/campaign/commands.sh RUN}
+cd "$(dirname "$0")/../.."
+
+# 1. calibration of gamma on seed 1000 (20 runs per candidate)
+bayesmpc calibrate --run "$RUN" --config docs/campaign/calibration.toml --quiet
+
+# 2. evaluation on seed 2 (disjoint from the calibration seed), calibrated gamma
+bayesmpc campaign --run "$RUN" --runs 200 --seed 2 --quiet --name evaluation \
+  --controllers smpc-gp,smpc-bnn,hybrid-gp,clairvoyant
+
+# 3. ablation on seed 3, 50 runs, gamma = 1 (the Gaussian theory)
+bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name ablation/default \
+  --controllers smpc-gp,smpc-bnn,hybrid-gp,clairvoyant
+for cfg in docs/campaign/ablation/*.toml; do
+  name=$(basename "$cfg" .toml)
+  bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name "ablation/$name" \
+    --controllers smpc-gp --config "$cfg"
+done
+
+# 4. the exported data and tables of the write-up
+python benchmarks/export_campaign.py --run "$RUN" --name evaluation --out docs/campaign/data/evaluation
+for f in "$RUN"/ablation/*.json; do
+  name=$(basename "$f" .json)
+  python benchmarks/export_campaign.py --run "$RUN" --name "ablation/$name" --out "docs/campaign/data/ablation-$name"
+done
