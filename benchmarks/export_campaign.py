@@ -6,6 +6,7 @@ failures) from ``RUN/NAME.json`` and ``RUN/NAME/runs.jsonl``; prints a Markdown 
 of the per-controller results for the write-up. Run:
 
     python benchmarks/export_campaign.py --run RUN --name campaign --out docs/campaign/data/final
+    python benchmarks/export_campaign.py --run RUN --calibration --out docs/campaign/data/calibration
 """
 
 from __future__ import annotations
@@ -67,12 +68,44 @@ def markdown(summary: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def calibration_markdown(record: dict[str, Any]) -> str:
+    """The evaluated gammas of a calibration record as a Markdown table (rates in %)."""
+    rows = [
+        "| controller | γ | step violations [%] | unplanned [%] | bound compared [%] | meets "
+        "| band-phase cost |\n|---|---|---|---|---|---|---|"
+    ]
+    for name, c in record["controllers"].items():
+        for e in c["evaluations"]:
+            chosen = " (chosen)" if e["gamma"] == c["gamma"] else ""
+            rows.append(
+                f"| {name} | {e['gamma']:g}{chosen} | {_pct(e['step_violation_rate'])} "
+                f"| {_pct(e['unplanned_rate'])} | {_pct(e['bound_value'])} "
+                f"| {'yes' if e['meets_target'] else 'no'} | {e['band_cost_mean']:.3g} |"
+            )
+    for name, r in record.get("references", {}).items():
+        rows.append(
+            f"| {name} (reference) | – | {_pct(r['step_violation_rate'])} | – | – | – "
+            f"| {r['band_cost_mean']:.3g} |"
+        )
+    return "\n".join(rows)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="run directory")
     parser.add_argument("--name", default="campaign", help="campaign name (RUN/NAME.json)")
     parser.add_argument("--out", type=Path, required=True, help="output stem (no suffix)")
+    parser.add_argument(
+        "--calibration", action="store_true", help="export RUN/calibration.json instead"
+    )
     args = parser.parse_args()
+    if args.calibration:
+        record = read_json(args.run / "calibration.json")
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(args.out.with_suffix(".json"), record)
+        print(calibration_markdown(record))
+        print(f"wrote {args.out.with_suffix('.json')}")
+        return
     summary = read_json(args.run / f"{args.name}.json")
     records = read_runs(args.run / summary["runs_file"])
     done = finished_runs(records, summary["seed"], summary["fingerprint"])

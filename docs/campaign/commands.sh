@@ -22,6 +22,7 @@ for cfg in docs/campaign/ablation/*.toml; do
 done
 
 # 4. the exported data and tables of the write-up
+python benchmarks/export_campaign.py --run "$RUN" --calibration --out docs/campaign/data/calibration
 python benchmarks/export_campaign.py --run "$RUN" --name evaluation --out docs/campaign/data/evaluation
 for f in "$RUN"/ablation/*.json; do
   name=$(basename "$f" .json)

@@ -127,8 +127,8 @@ def calibrate(
     target = cl.target_rate
     run_dir = Path(run_dir)
 
-    def evaluate(name: str, gamma: float) -> dict[str, Any]:
-        cfg = config.replace(closed_loop=cl.replace(backoff_multiplier=gamma, calibrated=()))
+    def campaign(name: str, cfg: CaseStudyConfig, out_name: str) -> dict[str, Any]:
+        """One controller's campaign on the calibration seeds; its per-controller result."""
         summary = run_campaign(
             run_dir,
             cal.runs,
@@ -139,9 +139,13 @@ def calibrate(
             config=cfg,
             progress=progress,
             episode_fn=episode_fn,
-            name=_campaign_name(name, gamma),
+            name=out_name,
         )
-        result = summary["results"][name]
+        return summary["results"][name]
+
+    def evaluate(name: str, gamma: float) -> dict[str, Any]:
+        cfg = config.replace(closed_loop=cl.replace(backoff_multiplier=gamma, calibrated=()))
+        result = campaign(name, cfg, _campaign_name(name, gamma))
         value = rate_bound(result, cal.metric, cal.bound)
         return {
             "gamma": gamma,
@@ -177,19 +181,7 @@ def calibrate(
         }
     references = {}
     for name in cal.reference:
-        summary = run_campaign(
-            run_dir,
-            cal.runs,
-            [name],
-            cal.seed,
-            workers=workers,
-            scheduler=scheduler,
-            config=config,
-            progress=progress,
-            episode_fn=episode_fn,
-            name=f"{CALIBRATION_DIR}/{name}",
-        )
-        r = summary["results"][name]
+        r = campaign(name, config, f"{CALIBRATION_DIR}/{name}")
         references[name] = {
             "step_violation_rate": r["step_violation_rate"]["estimate"],
             "band_cost_mean": r["band_cost"]["mean"],
@@ -213,9 +205,7 @@ def calibrate(
 
 def _tradeoff_figure(run_dir: Path, record: dict[str, Any]) -> list[str]:
     """Step violation rate against band-phase cost for every evaluated γ."""
-    import matplotlib.pyplot as plt
-
-    from bayesmpc.report.figures import tradeoff_figure
+    from bayesmpc.report.figures import save_figure, tradeoff_figure
 
     curves = {
         name: [
@@ -229,14 +219,9 @@ def _tradeoff_figure(run_dir: Path, record: dict[str, Any]) -> list[str]:
         n: (r["step_violation_rate"], r["band_cost_mean"]) for n, r in record["references"].items()
     }
     fig = tradeoff_figure(curves, chosen, refs, target=record["target"])
-    stem = run_dir / CALIBRATION_DIR / "tradeoff"
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for ext in ("png", "svg"):
-        fig.savefig(f"{stem}.{ext}")
-        paths.append(f"{CALIBRATION_DIR}/tradeoff.{ext}")
-    plt.close(fig)
-    return paths
+    (run_dir / CALIBRATION_DIR).mkdir(parents=True, exist_ok=True)
+    paths = save_figure(fig, run_dir / CALIBRATION_DIR / "tradeoff")
+    return [p.relative_to(run_dir).as_posix() for p in paths]
 
 
 def read_calibration(run_dir: str | os.PathLike) -> dict[str, Any] | None:

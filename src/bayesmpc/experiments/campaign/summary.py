@@ -220,9 +220,8 @@ def _write_figure(
     name: str = CAMPAIGN_DIR,
 ) -> list[str]:
     """Violation rates and X spread near the lower band edge: PNG + SVG in ``<name>/``."""
-    import matplotlib.pyplot as plt
 
-    from bayesmpc.report.figures import campaign_figure
+    from bayesmpc.report.figures import campaign_figure, save_figure
     from bayesmpc.systems.wwtp import funnel_bounds
 
     controllers = summary["controllers"]
@@ -246,11 +245,6 @@ def _write_figure(
         funnel_bounds(config.wwtp, t[window])[0],
         target=summary["target_violation_rate"],
     )
-    stem = run_dir / name / "campaign"
-    stem.parent.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for ext in ("png", "svg"):
-        fig.savefig(f"{stem}.{ext}")
-        paths.append(f"{name}/campaign.{ext}")
-    plt.close(fig)
-    return paths
+    (run_dir / name).mkdir(parents=True, exist_ok=True)
+    paths = save_figure(fig, run_dir / name / "campaign")
+    return [p.relative_to(run_dir).as_posix() for p in paths]
