@@ -145,7 +145,7 @@ class MPC:
         self._lam_x0: np.ndarray | None = None
         self._lam_g0: np.ndarray | None = None
         self._plan_u: np.ndarray | None = None
-        if getattr(self, "disturbance", None) is not None:
+        if self.disturbance is not None:
             self.disturbance.reset()
 
     def _static_variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
