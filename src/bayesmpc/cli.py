@@ -1,15 +1,32 @@
-"""The ``bayesmpc`` command line."""
+"""The ``bayesmpc`` command line.
+
+Every failure ends in one line on stderr, ``bayesmpc COMMAND: error: MESSAGE``, and
+an exit code from :data:`bayesmpc.errors.EXIT_CODES` (see ``docs/reliability.md``);
+``--debug`` (or ``BAYESMPC_DEBUG=1``) adds the traceback.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from bayesmpc import __version__
+from bayesmpc.errors import (
+    EXIT_FILESYSTEM,
+    EXIT_INPUT,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    BayesMPCError,
+    InputError,
+)
 
 Handler = Callable[[argparse.Namespace], int]
+MODEL_KINDS = ("gp", "sparse-gp", "bnn")
 
 
 def _out_dir(value: str) -> Path:
@@ -26,16 +43,80 @@ def _existing_dir(value: str) -> Path:
     return path
 
 
+def _existing_file(value: str) -> str:
+    if not Path(value).is_file():
+        raise argparse.ArgumentTypeError(f"{value} is not an existing file")
+    return value
+
+
+def _int_at_least(minimum: int) -> Callable[[str], int]:
+    def parse(value: str) -> int:
+        try:
+            number = int(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {value!r}") from None
+        if number < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {number}")
+        return number
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _positive_float(value: str) -> float:
+    try:
+        number = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {value!r}") from None
+    if not math.isfinite(number) or number <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {value}")
+    return number
+
+
+def _name_list(choices: Callable[[], Sequence[str]], what: str) -> Callable[[str], tuple[str, ...]]:
+    def parse(value: str) -> tuple[str, ...]:
+        names = tuple(n.strip() for n in value.split(","))
+        known = tuple(choices())
+        if not value.strip() or any(not n for n in names):
+            raise argparse.ArgumentTypeError(f"needs comma-separated {what} names, got {value!r}")
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise argparse.ArgumentTypeError(
+                f"unknown {what} {', '.join(map(repr, unknown))}; expected {', '.join(known)}"
+            )
+        if len(set(names)) != len(names):
+            raise argparse.ArgumentTypeError(f"lists a {what} twice: {value!r}")
+        return names
+
+    return parse
+
+
+def _controllers() -> tuple[str, ...]:
+    from bayesmpc.experiments.closed_loop import CONTROLLERS
+
+    return CONTROLLERS
+
+
+def _scheduler(value: str) -> str:
+    if "://" not in value or not value.split("://", 1)[1]:
+        raise argparse.ArgumentTypeError(
+            f"must be a scheduler address such as tcp://host:8786, got {value!r}"
+        )
+    return value
+
+
 def _cmd_generate_data(args: argparse.Namespace) -> int:
     from bayesmpc.experiments.config import load_config
     from bayesmpc.experiments.data import generate_dataset, write_dataset
+    from bayesmpc.rundir import run_lock
 
     cfg = load_config(args.config)
     data = cfg.data.replace(
         **{k: v for k, v in (("runs", args.runs), ("days", args.days)) if v is not None}
     )
-    table, summary = generate_dataset(cfg.wwtp, data, seed=args.seed, progress=not args.quiet)
-    write_dataset(args.out, table, summary)
+    with run_lock(args.out, "generate-data"):
+        table, summary = generate_dataset(cfg.wwtp, data, seed=args.seed, progress=not args.quiet)
+        write_dataset(args.out, table, summary)
     print(
         f"wrote {summary['n_points']} transitions ({summary['n_train']} train, "
         f"{summary['n_test']} test) to {args.out}/dataset.csv in "
@@ -47,32 +128,40 @@ def _cmd_generate_data(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from bayesmpc.experiments.config import load_config
-    from bayesmpc.experiments.train import train_models
+    from bayesmpc.experiments.train import train_models, training_arrays
+    from bayesmpc.rundir import run_lock
 
     cfg = load_config(args.config)
     out = args.out or args.data
-    for kind in args.model.split(","):
-        _, summary = train_models(args.data, kind, out, cfg.training)
-        for name, info in summary["outputs"].items():
-            print(
-                f"{kind} {name}: {info.get('n_train', summary['n_train_points'])} points, "
-                f"fit {info['fit_seconds']:.2f} s"
-            )
-        print(f"wrote {out}/{kind}/ (model files and summary.json)")
+    kinds = args.model  # validated by the parser: known kinds, no duplicates
+    with run_lock(out, "train", subdirs=kinds):
+        X, Y = training_arrays(args.data)  # validates dataset.csv before anything is written
+        for kind in kinds:
+            _, summary = train_models(args.data, kind, out, cfg.training, X=X, Y=Y)
+            for name, info in summary["outputs"].items():
+                print(
+                    f"{kind} {name}: {info.get('n_train', summary['n_train_points'])} points, "
+                    f"fit {info['fit_seconds']:.2f} s"
+                )
+            print(f"wrote {out}/{kind}/ (model files and summary.json)")
     return 0
 
 
 def _cmd_closed_loop(args: argparse.Namespace) -> int:
     from bayesmpc.experiments.closed_loop import compare_controllers
     from bayesmpc.experiments.config import load_config
+    from bayesmpc.rundir import run_lock
 
     cfg = load_config(args.config)
     cl = cfg.closed_loop
     if args.days is not None:
         cl = cl.replace(days=args.days)
     if args.controllers:
-        cl = cl.replace(controllers=tuple(args.controllers.split(",")))
-    results = compare_controllers(args.run, cfg.wwtp, cl, seed=args.seed, progress=not args.quiet)
+        cl = cl.replace(controllers=args.controllers)
+    with run_lock(args.run, "closed-loop", subdirs=("closed_loop", "figures")):
+        results = compare_controllers(
+            args.run, cfg.wwtp, cl, seed=args.seed, progress=not args.quiet
+        )
     print(
         f"{'controller':16s} {'violations':>10s} {'max [mg/L]':>10s} {'median ms':>10s} "
         f"{'p90 ms':>8s} {'total s':>8s} {'fails':>5s}"
@@ -90,9 +179,11 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from bayesmpc.experiments.config import load_config
     from bayesmpc.experiments.evaluate import evaluate_run
+    from bayesmpc.rundir import run_lock
 
     cfg = load_config(args.config)
-    metrics = evaluate_run(args.run, cfg, data_dir=args.data)
+    with run_lock(args.run, "evaluate", subdirs=("figures",)):
+        metrics = evaluate_run(args.run, cfg, data_dir=args.data)
     print("test set, standardized units (NLL, calibration and coverage include noise):")
     print(
         f"{'model':10s} {'output':6s} {'RMSE':>8s} {'NLL':>8s} {'miscal.':>8s} "
@@ -122,26 +213,25 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _cmd_campaign(args: argparse.Namespace) -> int:
     from bayesmpc.experiments.campaign import cli_main
+    from bayesmpc.rundir import run_lock
 
-    return int(cli_main(args) or 0)
+    with run_lock(args.run, "campaign", subdirs=("campaign", "figures")):
+        return int(cli_main(args) or 0)
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from bayesmpc.experiments.config import load_config
-    from bayesmpc.experiments.reproduce import ReproduceLockedError, reproduce
+    from bayesmpc.experiments.reproduce import reproduce
 
-    try:
-        results = reproduce(
-            args.out,
-            load_config(args.config),
-            seed=args.seed,
-            quick=args.quick,
-            jobs=args.jobs,
-            progress=not args.quiet,
-        )
-    except ReproduceLockedError as exc:
-        print(f"bayesmpc reproduce: error: {exc}", file=sys.stderr)
-        return 2
+    results = reproduce(
+        args.out,
+        load_config(args.config),
+        seed=args.seed,
+        quick=args.quick,
+        jobs=args.jobs,
+        progress=not args.quiet,
+        force=args.force,
+    )
     print(f"{'stage':16s} {'seconds':>8s}  this run")
     for name, s in results["stages"].items():
         print(f"{name:16s} {s['seconds']:8.1f}  {'cached' if s['cached'] else 'computed'}")
@@ -168,11 +258,14 @@ def build_parser() -> argparse.ArgumentParser:
         description="Learning-supported stochastic MPC: the wastewater case study and tools.",
     )
     parser.add_argument("--version", action="version", version=f"bayesmpc {__version__}")
+    debug_help = "print the traceback of an error (also BAYESMPC_DEBUG=1)"
+    parser.add_argument("--debug", action="store_true", help=debug_help)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, handler: Handler, help_: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_, description=help_)
         p.set_defaults(handler=handler)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
         return p
 
     p = add(
@@ -181,10 +274,12 @@ def build_parser() -> argparse.ArgumentParser:
         "Simulate the nominal-MPC closed loops and write the training data set.",
     )
     p.add_argument("--out", type=_out_dir, required=True, help="output directory")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--runs", type=int, default=None, help="number of runs (default 6)")
-    p.add_argument("--days", type=float, default=None, help="days per run (default 70)")
-    p.add_argument("--config", default=None, help="TOML file overriding the defaults")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0)")
+    p.add_argument("--runs", type=_int_at_least(1), default=None, help="number of runs (default 6)")
+    p.add_argument("--days", type=_positive_float, default=None, help="days per run (default 70)")
+    p.add_argument(
+        "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add(
@@ -196,10 +291,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--data", type=_existing_dir, required=True, help="data directory written by generate-data"
     )
     p.add_argument(
-        "--model", required=True, help="gp, sparse-gp or bnn (comma-separated for several)"
+        "--model",
+        type=_name_list(lambda: MODEL_KINDS, "model"),
+        required=True,
+        help="gp, sparse-gp or bnn (comma-separated for several)",
     )
     p.add_argument("--out", type=_out_dir, default=None, help="run directory (default: --data)")
-    p.add_argument("--config", default=None, help="TOML file overriding the defaults")
+    p.add_argument(
+        "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
+    )
 
     p = add(
         "closed-loop",
@@ -214,12 +314,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--controllers",
+        type=_name_list(_controllers, "controller"),
         default=None,
         help="comma-separated, default nominal,hybrid-gp,hybrid-bnn,smpc-gp,smpc-bnn",
     )
-    p.add_argument("--days", type=float, default=None, help="closed-loop length, d (default 50)")
-    p.add_argument("--seed", type=int, default=0, help="realization seed (default 0)")
-    p.add_argument("--config", default=None, help="TOML file overriding the defaults")
+    p.add_argument(
+        "--days", type=_positive_float, default=None, help="closed-loop length, d (default 50)"
+    )
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="realization seed (default 0)")
+    p.add_argument(
+        "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add(
@@ -240,7 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="data directory with dataset.csv (default: --run)",
     )
-    p.add_argument("--config", default=None, help="TOML file overriding the defaults")
+    p.add_argument(
+        "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
+    )
 
     p = add(
         "campaign",
@@ -250,24 +357,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--run", type=_existing_dir, required=True, help="run directory with trained models"
     )
-    p.add_argument("--runs", type=int, required=True, help="closed loops per controller")
+    p.add_argument(
+        "--runs", type=_int_at_least(1), required=True, help="closed loops per controller"
+    )
     p.add_argument(
         "--controllers",
+        type=_name_list(_controllers, "controller"),
         default=None,
         help="comma-separated (default: the closed-loop settings' controllers)",
     )
     p.add_argument(
         "--scheduler",
+        type=_scheduler,
         default=None,
         help="address of an existing Dask scheduler, e.g. tcp://host:8786 "
         "(default: start a LocalCluster)",
     )
     p.add_argument(
-        "--workers", type=int, default=2, help="LocalCluster worker processes (default 2)"
+        "--workers",
+        type=_int_at_least(1),
+        default=2,
+        help="LocalCluster worker processes (default 2)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
-    p.add_argument("--config", default=None, help="TOML file overriding the defaults")
+    p.add_argument("--seed", type=_int_at_least(0), default=0, help="campaign seed (default 0)")
+    p.add_argument(
+        "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
+    )
 
     p = add(
         "reproduce",
@@ -276,8 +392,12 @@ def build_parser() -> argparse.ArgumentParser:
         "study, report) into one directory; finished stages are cached and a rerun resumes.",
     )
     p.add_argument("--out", type=_out_dir, required=True, help="output directory")
-    p.add_argument("--config", default=None, help="TOML file overriding the defaults")
-    p.add_argument("--seed", type=int, default=0, help="random seed of every stage (default 0)")
+    p.add_argument(
+        "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
+    )
+    p.add_argument(
+        "--seed", type=_int_at_least(0), default=0, help="random seed of every stage (default 0)"
+    )
     p.add_argument(
         "--quick",
         action="store_true",
@@ -285,29 +405,80 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--jobs",
-        type=int,
+        type=_int_at_least(1),
         default=1,
         help="worker processes of the computation-time study (default 1; more is faster "
         "but measures step times under load)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite files in --out that no reproduce run wrote (e.g. your own "
+        "generate-data output); without it reproduce refuses and lists them",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = add("config", _cmd_config_show, "Show the effective configuration as TOML.")
     p.add_argument("action", choices=["show"], help="what to do (show)")
-    p.add_argument("--config", default=None, help="TOML file overriding the defaults")
+    p.add_argument(
+        "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
+    )
     p.add_argument("--docs", action="store_true", help="also list every setting with its doc")
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 2000 else text[:2000] + "…"
+
+
+def exit_code_for(exc: BaseException) -> int:
+    """The exit code of the ``bayesmpc`` command for an exception (``docs/reliability.md``)."""
+    if isinstance(exc, BayesMPCError):
+        return exc.exit_code
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    if isinstance(exc, FileNotFoundError | NotADirectoryError | IsADirectoryError):
+        return EXIT_INPUT
+    if isinstance(exc, OSError):  # permission denied, read-only file system, disk full
+        return EXIT_FILESYSTEM
+    if isinstance(exc, ValueError | TypeError):
+        return EXIT_INPUT
+    return EXIT_INTERNAL
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``bayesmpc`` command."""
+    """Entry point of the ``bayesmpc`` command: one line on stderr and an exit code per error."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("BAYESMPC_DEBUG") == "1"
+    prefix = f"bayesmpc {args.command}: error:"
     try:
         return int(args.handler(args))
-    except (ValueError, FileNotFoundError, NotADirectoryError, TypeError) as exc:
-        print(f"bayesmpc {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        if debug:
+            traceback.print_exc()
+        print(
+            f"bayesmpc {args.command}: interrupted; finished work is kept, rerun the same "
+            "command to resume",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # the one place that turns errors into exit codes
+        code = exit_code_for(exc)
+        if debug:
+            traceback.print_exc()
+        if isinstance(exc, BayesMPCError | InputError):
+            message = _one_line(exc)
+        elif isinstance(exc, OSError) and exc.filename is not None:
+            what = exc.strerror or type(exc).__name__
+            message = f"{what}: {exc.filename}"
+        elif code == EXIT_INTERNAL:
+            message = f"internal error {type(exc).__name__}: {_one_line(exc)} (rerun with --debug)"
+        else:
+            message = _one_line(exc)
+        print(f"{prefix} {message}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":  # pragma: no cover

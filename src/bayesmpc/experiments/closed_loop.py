@@ -252,10 +252,36 @@ def compare_controllers(
 
     Writes into ``run_dir``: ``closed_loop.json`` ({controller: summary}),
     ``closed_loop/<controller>.csv`` (the trajectory) and ``figures/closed_loop.{png,svg}``.
+    Nothing is written until every controller has run and the figure is drawn.
+
+    Every summary records the ``seed``, ``days`` and ``settings_digest`` (of the plant
+    and closed-loop settings other than the controller list) it was computed with.
+    When ``closed_loop.json`` already holds other controllers:
+
+    - computed with the same settings, they are kept and the new ones merged in;
+    - computed with other settings, the new results go *beside* it, into
+      ``closed_loop-<digest>.json``, ``closed_loop-<digest>/`` and
+      ``figures/closed_loop-<digest>.*``, and ``closed_loop.json`` is left as it is.
+
+    Raises ``ComputationError`` (and writes nothing) if every MPC solve of a
+    controller failed: such a closed loop says nothing about the controller.
     """
+    import hashlib
+    import io
+    import json
+    from types import SimpleNamespace
+
+    import pandas as pd
     from tqdm.auto import tqdm
 
-    from bayesmpc.io import atomic_write_text, write_json
+    from bayesmpc.errors import ArtifactError, ComputationError
+    from bayesmpc.io import (
+        atomic_write_bytes,
+        atomic_write_text,
+        read_json,
+        to_jsonable,
+        write_json,
+    )
     from bayesmpc.report.closed_loop_figure import closed_loop_figure
 
     run_dir = Path(run_dir)
@@ -265,29 +291,70 @@ def compare_controllers(
             raise ValueError(
                 f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}"
             )
+    check_int("seed", seed, minimum=0)
+    settings = {
+        "wwtp": wwtp.to_dict(),
+        "closed_loop": {k: v for k, v in cl.to_dict().items() if k != "controllers"},
+        "seed": seed,
+    }
+    digest = hashlib.sha256(json.dumps(to_jsonable(settings), sort_keys=True).encode()).hexdigest()[
+        :12
+    ]
     models = load_models(run_dir)
     results: dict[str, dict[str, Any]] = {}
-    trajectories: dict[str, Trajectory] = {}
-    (run_dir / "closed_loop").mkdir(parents=True, exist_ok=True)
+    trajectories: dict[str, Any] = {}
     for name in tqdm(names, desc="closed loop", unit="controller", disable=not progress):
         controller = build_controller(name, models, wwtp, cl)
         traj, summary = run_episode(controller, name, wwtp, cl, seed, 0)
-        results[name] = summary
+        if summary["n_steps"] > 0 and summary["failures"] >= summary["n_steps"]:
+            raise ComputationError(
+                f"every one of the {summary['n_steps']} MPC solves of controller {name!r} "
+                "failed (damaged model parameters or an infeasible problem?); "
+                f"nothing was written to {run_dir}"
+            )
+        results[name] = {**summary, "seed": seed, "days": cl.days, "settings_digest": digest}
         trajectories[name] = traj
-        atomic_write_text(
-            run_dir / "closed_loop" / f"{name}.csv", traj.to_pandas().to_csv(index=False)
+
+    path = run_dir / "closed_loop.json"
+    old: dict[str, Any] = {}
+    if path.exists():
+        try:
+            old = read_json(path)
+        except ArtifactError:
+            old = {}
+        old = old if isinstance(old, dict) else {}
+    others = {k: v for k, v in old.items() if k not in results}
+    compatible = {
+        k: v
+        for k, v in others.items()
+        if isinstance(v, dict) and v.get("settings_digest") == digest
+    }
+    beside = bool(others) and len(compatible) < len(others)
+    stem = f"closed_loop-{digest}" if beside else "closed_loop"
+    kept: dict[str, Any] = {}
+    for name in [] if beside else list(compatible):
+        csv = run_dir / "closed_loop" / f"{name}.csv"
+        if not csv.is_file():
+            continue
+        frame = pd.read_csv(csv)
+        kept[name] = SimpleNamespace(
+            t=frame["t"].to_numpy(float),
+            x=frame[list(NAMES[0])].to_numpy(float),
+            u=frame[list(NAMES[1])].to_numpy(float)[:-1],
         )
-    write_json(
-        run_dir / "closed_loop.json",
-        {
-            **results,
-        },
-    )
-    fig = closed_loop_figure(wwtp, trajectories)
+    fig = closed_loop_figure(wwtp, {**kept, **trajectories})  # may fail: nothing written yet
+    merged = {**({} if beside else compatible), **results}
+    merged = {k: merged[k] for k in [*(k for k in old if k in merged), *results] if k in merged}
+    (run_dir / stem).mkdir(parents=True, exist_ok=True)
+    for name, traj in trajectories.items():
+        atomic_write_text(run_dir / stem / f"{name}.csv", traj.to_pandas().to_csv(index=False))
     (run_dir / "figures").mkdir(exist_ok=True)
     for ext in ("png", "svg"):
-        fig.savefig(run_dir / "figures" / f"closed_loop.{ext}", bbox_inches="tight")
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, bbox_inches="tight")
+        atomic_write_bytes(run_dir / "figures" / f"{stem}.{ext}", buf.getvalue())
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+    write_json(run_dir / f"{stem}.json", dict(merged))
     return results

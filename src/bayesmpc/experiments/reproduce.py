@@ -18,8 +18,15 @@ Then ``results.json`` (see ``docs/results-schema.md``) is written. Each stage's 
 key covers its settings (only the configuration sections it reads, the seed) and the
 content of its input files, so changing e.g. ``training.bnn_epochs`` redoes
 ``train-bnn`` and what depends on the BNN, and nothing else. Records live in
-``DIR/stages/<stage>.json`` (see :mod:`bayesmpc.experiments.stages`). A lock file
-``DIR/stages/.lock`` keeps two runs from writing into the same directory at once.
+``DIR/stages/<stage>.json`` (see :mod:`bayesmpc.experiments.stages`), with the
+content hashes of the files each stage read and wrote: an output that was truncated,
+edited or replaced since is recomputed (the changed file is kept under
+``DIR/stages/replaced/``), never reused. The run-directory lock
+``DIR/.bayesmpc.lock`` (:mod:`bayesmpc.rundir`) keeps two commands from writing
+into the same directory at once. Before any work, ``reproduce`` checks that ``DIR``
+is writable and that it holds no file a stage would overwrite that no reproduce run
+wrote (e.g. the user's own ``generate-data`` output); it refuses, naming them, unless
+``force`` is set.
 
 ``--quick`` applies :data:`QUICK_OVERRIDES` on top of the configuration: the same
 pipeline on a small problem, in about two minutes on two cores.
@@ -28,7 +35,6 @@ pipeline on a small problem, in about two minutes on two cores.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import os
 from collections.abc import Callable, Iterator, Mapping
@@ -36,9 +42,11 @@ from pathlib import Path
 from typing import Any
 
 from bayesmpc import __version__
+from bayesmpc.errors import ForeignDataError, RunDirectoryLockedError
 from bayesmpc.experiments.config import CaseStudyConfig
-from bayesmpc.experiments.stages import STAGES_DIR, StageRunner, canonical_json
+from bayesmpc.experiments.stages import StageRunner, canonical_json
 from bayesmpc.io import read_json, write_json
+from bayesmpc.rundir import run_lock
 
 STAGES = (
     "data",
@@ -52,6 +60,20 @@ STAGES = (
 )
 MODEL_KINDS = ("gp", "sparse-gp", "bnn")
 RESULTS_FILE = "results.json"
+STAGE_OUTPUTS: dict[str, list[str]] = {
+    "data": ["dataset.csv", "dataset.json"],
+    **{f"train-{kind}": [kind] for kind in MODEL_KINDS},
+    "evaluate": [
+        "metrics.json",
+        "calibration.csv",
+        "open_loop.csv",
+        *(f"figures/{f}.png" for f in ("calibration", "std_heatmaps", "step_response")),
+    ],
+    "closed-loop": ["closed_loop.json", "closed_loop", "figures/closed_loop.png"],
+    "timing": ["timing.json", "figures/timing.png"],
+    "report": ["report.html", "report.md"],
+}
+"""What each stage writes (relative to ``DIR``); each is hashed in the stage's record."""
 
 QUICK_OVERRIDES: dict[str, Any] = {
     # 2 runs x 20 d = 320 transitions (256 train, 64 test) instead of 6 x 70 d.
@@ -80,8 +102,8 @@ QUICK_OVERRIDES: dict[str, Any] = {
 """What ``--quick`` changes, applied on top of the defaults or ``--config``."""
 
 
-class ReproduceLockedError(RuntimeError):
-    """Another ``bayesmpc reproduce`` is writing into the same directory."""
+class ReproduceLockedError(RunDirectoryLockedError):
+    """Another bayesmpc command is writing into the same directory."""
 
 
 # -- configuration ------------------------------------------------------------------------
@@ -114,20 +136,28 @@ def training_settings_for(kind: str, training: Mapping[str, Any]) -> dict[str, A
 # -- locking ------------------------------------------------------------------------------
 @contextlib.contextmanager
 def directory_lock(out: Path) -> Iterator[None]:
-    """Hold an exclusive lock on ``out/stages/.lock`` (raises if another run holds it)."""
-    path = out / STAGES_DIR / ".lock"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as exc:
-            raise ReproduceLockedError(
-                f"another `bayesmpc reproduce` is running in {out} (lock {path})"
-            ) from exc
-        try:
+    """Hold the run-directory lock of ``out`` (raises at once if another command holds it)."""
+    try:
+        with run_lock(out, "reproduce"):
             yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    except RunDirectoryLockedError as exc:
+        if isinstance(exc, ReproduceLockedError):
+            raise
+        raise ReproduceLockedError(str(exc)) from exc
+
+
+def check_foreign(runner: StageRunner) -> None:
+    """Refuse (``ForeignDataError``) if ``DIR`` holds outputs no reproduce run wrote."""
+    foreign = [p for name in STAGES for p in runner.foreign_outputs(name, STAGE_OUTPUTS[name])]
+    results = runner.root / RESULTS_FILE
+    if results.exists() and not any(runner.owns(name) for name in STAGES):
+        foreign.append(results)
+    if foreign:
+        raise ForeignDataError(
+            f"{runner.root} holds {', '.join(str(p.relative_to(runner.root)) for p in foreign)}, "
+            "which no `bayesmpc reproduce` run wrote; reproduce would overwrite them. Use "
+            "another --out, move them away, or pass --force to overwrite them"
+        )
 
 
 # -- stage bodies ---------------------------------------------------------------------------
@@ -234,8 +264,13 @@ def reproduce(
     jobs: int = 1,
     progress: bool = True,
     after_stage: Callable[[str], None] | None = None,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Run every stage into ``out`` (skipping cached ones); returns the results dict.
+
+    ``force`` lets stages overwrite files in ``out`` that no reproduce run wrote;
+    without it such files make ``reproduce`` refuse before any work
+    (:class:`~bayesmpc.errors.ForeignDataError`, naming them).
 
     ``after_stage(name)`` is called after each stage has finished and been recorded
     (a hook for progress reporting and tests).
@@ -250,18 +285,20 @@ def reproduce(
         raise NotADirectoryError(f"--out {out} exists and is not a directory")
     check_int("seed", seed)
     check_int("jobs", jobs, minimum=1)
+    if not isinstance(force, bool):
+        raise TypeError(f"force must be a bool, got {type(force).__name__}")
     cfg = config or CaseStudyConfig()
     if quick:
         cfg = quick_config(cfg)
-    out.mkdir(parents=True, exist_ok=True)
     bar = tqdm(total=len(STAGES), desc="reproduce", unit="stage", disable=not progress)
     runner = StageRunner(
-        out, log=lambda msg: tqdm.write(f"[reproduce] {msg}") if progress else None
+        out, log=lambda msg: tqdm.write(f"[reproduce] {msg}") if progress else None, force=force
     )
     c = cfg.to_dict()
     data_in = [out / "dataset.csv", out / "dataset.json"]
 
     def step(name: str, settings: dict, fn: Callable[[], Any], inputs=(), outputs=()) -> None:
+        assert list(outputs) == STAGE_OUTPUTS[name], name
         bar.set_postfix_str(name)
         runner.run(name, settings, fn, inputs=inputs, outputs=outputs)
         bar.update()
@@ -269,12 +306,14 @@ def reproduce(
             after_stage(name)
 
     with directory_lock(out):
+        if not force:
+            check_foreign(runner)
         try:
             step(
                 "data",
                 {"wwtp": c["wwtp"], "data": c["data"], "seed": seed},
                 lambda: _data_stage(out, cfg, seed, progress),
-                outputs=["dataset.csv", "dataset.json"],
+                outputs=STAGE_OUTPUTS["data"],
             )
             for kind in MODEL_KINDS:
                 step(
@@ -282,15 +321,14 @@ def reproduce(
                     {"model": kind, "training": training_settings_for(kind, c["training"])},
                     lambda kind=kind: _train_stage(out, cfg, kind),
                     inputs=data_in,
-                    outputs=[f"{kind}/model.json", f"{kind}/summary.json"],
+                    outputs=STAGE_OUTPUTS[f"train-{kind}"],
                 )
-            figures = ["calibration", "std_heatmaps", "step_response"]
             step(
                 "evaluate",
                 {"evaluation": c.get("evaluation", {})},
                 lambda: _evaluate_stage(out, cfg),
                 inputs=[*data_in, *(out / k for k in MODEL_KINDS)],
-                outputs=["metrics.json", *(f"figures/{f}.png" for f in figures)],
+                outputs=STAGE_OUTPUTS["evaluate"],
             )
             cl = dict(c["closed_loop"])
             step(
@@ -298,7 +336,7 @@ def reproduce(
                 {"wwtp": c["wwtp"], "closed_loop": cl, "seed": seed},
                 lambda: _closed_loop_stage(out, cfg, seed, progress),
                 inputs=[out / k for k in _closed_loop_kinds(cfg)],
-                outputs=["closed_loop.json", "figures/closed_loop.png"],
+                outputs=STAGE_OUTPUTS["closed-loop"],
             )
             cl_timing = {k: v for k, v in cl.items() if k not in ("controllers", "days")}
             reuse = _reuse_bnn_run(cfg)
@@ -319,7 +357,7 @@ def reproduce(
                     out / "bnn",
                     *([out / "closed_loop.json"] if reuse else []),
                 ],
-                outputs=["timing.json", "figures/timing.png"],
+                outputs=STAGE_OUTPUTS["timing"],
             )
             results = collect_results(out, cfg, seed, runner)
             step(
@@ -327,7 +365,7 @@ def reproduce(
                 {"quick": quick},
                 lambda: write_report(out, results, quick=quick),
                 inputs=[_stable_digest(results), out / "timing.json", out / "figures"],
-                outputs=["report.html", "report.md"],
+                outputs=STAGE_OUTPUTS["report"],
             )
             results["stages"]["report"] = {
                 "seconds": runner.results["report"].seconds,

@@ -121,7 +121,9 @@ def train_models(
         model = make_regressor(kind, j, settings).fit(X, Y[:, j])
         per_output[name] = {**model.summary(), "fit_seconds": time.perf_counter() - tic}
         models.append(model)
-    bundle = IndependentOutputs(models, OUTPUTS)
+    bundle = IndependentOutputs(
+        models, OUTPUTS, feature_names=FEATURES, label_names=[f"d_{o}" for o in OUTPUTS]
+    )
     target = Path(out_dir) / kind
     bundle.save(target)
     summary = {

@@ -113,25 +113,38 @@ class Regressor(abc.ABC):
         self._require_fitted()
         return {"kind": self.kind, "n_features": self.n_features, **self._summary()}
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Save to ``<path>.json`` + ``<path>.npz`` (safe, versioned; no pickle)."""
+    def save(self, path: str | os.PathLike, describes: dict[str, Any] | None = None) -> None:
+        """Save to ``<path>.json`` + ``<path>.npz`` (safe, versioned; no pickle).
+
+        ``describes`` (e.g. ``{"output": "X", "features": [...], "label": "d_X"}``) is
+        recorded in the header and checked by :meth:`load`'s ``expect``.
+        """
         from bayesmpc.io import save_artifact
 
         self._require_fitted()
         meta, arrays = self._state()
-        save_artifact(path, self.kind, {"n_features": self.n_features, **meta}, arrays)
+        save_artifact(
+            path,
+            self.kind,
+            {"n_features": self.n_features, **meta},
+            arrays,
+            describes={"kind": self.kind, **(describes or {})},
+        )
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> Self:
-        """Load a model written by :meth:`save`; raises ``ArtifactError`` on a bad file."""
+    def load(cls, path: str | os.PathLike, expect: dict[str, Any] | None = None) -> Self:
+        """Load a model written by :meth:`save`; raises ``ArtifactError`` on a bad file.
+
+        ``expect`` items must equal what the file says it describes (format 2 files).
+        """
         from bayesmpc.io import ArtifactError, load_artifact
 
-        meta, arrays = load_artifact(path, cls.kind)
+        meta, arrays = load_artifact(path, cls.kind, expect=expect)
         try:
             obj = cls._from_state(meta, arrays)
-        except (KeyError, ValueError, TypeError) as exc:
+            obj._n_features = int(meta["n_features"])
+        except (KeyError, ValueError, TypeError, IndexError, AttributeError) as exc:
             raise ArtifactError(f"{path}: inconsistent {cls.kind} model file: {exc}") from exc
-        obj._n_features = int(meta["n_features"])
         obj._fitted = True
         return obj
 

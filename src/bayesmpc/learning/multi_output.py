@@ -15,7 +15,7 @@ from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.registry import regressor_class
 from bayesmpc.validation import as_finite_array
 
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
 
 
 class IndependentOutputs:
@@ -25,7 +25,13 @@ class IndependentOutputs:
     input to a (n_outputs,1) mean and a (n_outputs,1) latent variance.
     """
 
-    def __init__(self, models: Sequence[Regressor], output_names: Sequence[str]) -> None:
+    def __init__(
+        self,
+        models: Sequence[Regressor],
+        output_names: Sequence[str],
+        feature_names: Sequence[str] | None = None,
+        label_names: Sequence[str | None] | None = None,
+    ) -> None:
         if len(models) != len(output_names) or not models:
             raise ValueError(
                 f"models and output_names must be non-empty and of equal length, got "
@@ -39,6 +45,13 @@ class IndependentOutputs:
             raise ValueError(f"all output models must take the same inputs, got sizes {dims}")
         self.models = tuple(models)
         self.output_names = tuple(output_names)
+        n = self.models[0].n_features
+        self.feature_names = tuple(feature_names or (f"x{i}" for i in range(n)))
+        if len(self.feature_names) != n:
+            raise ValueError(f"{len(self.feature_names)} feature names for {n} features")
+        self.label_names = tuple(label_names or (None,) * len(self.models))
+        if len(self.label_names) != len(self.models):
+            raise ValueError(f"{len(self.label_names)} label names for {len(self.models)} outputs")
         self._casadi: dict[bool, ca.Function] = {}
 
     @property
@@ -83,39 +96,116 @@ class IndependentOutputs:
         return self._casadi[include_noise]
 
     def save(self, directory: str | os.PathLike) -> None:
-        """Write one artifact per output plus ``model.json`` (the manifest) into ``directory``."""
+        """Write one artifact per output plus ``model.json`` (the manifest) into ``directory``.
+
+        The manifest records the kind, the feature names and, per output, its name,
+        label, file and the SHA-256 of the file's header; each output's header records
+        the same description and the hash of its arrays. :meth:`load` checks them all.
+        """
+        from bayesmpc.io import sha256_file
+
         directory = Path(directory)
         if directory.exists() and not directory.is_dir():
             raise NotADirectoryError(f"model directory {directory} exists and is not a directory")
         directory.mkdir(parents=True, exist_ok=True)
-        for name, model in zip(self.output_names, self.models, strict=True):
-            model.save(directory / f"output_{name}")
+        entries = []
+        for name, label, model in zip(
+            self.output_names, self.label_names, self.models, strict=True
+        ):
+            file = f"output_{name}"
+            model.save(
+                directory / file,
+                describes={"output": name, "features": list(self.feature_names), "label": label},
+            )
+            entries.append(
+                {
+                    "name": name,
+                    "kind": model.kind,
+                    "label": label,
+                    "file": file,
+                    "sha256": sha256_file(directory / f"{file}.json"),
+                }
+            )
         write_json(
             directory / "model.json",
             {
                 "manifest_version": MANIFEST_VERSION,
-                "outputs": [
-                    {"name": n, "kind": m.kind, "file": f"output_{n}"}
-                    for n, m in zip(self.output_names, self.models, strict=True)
-                ],
+                "kind": self.kind,
+                "features": list(self.feature_names),
+                "outputs": entries,
             },
         )
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> IndependentOutputs:
-        """Load a directory written by :meth:`save`."""
+    def load(cls, directory: str | os.PathLike, kind: str | None = None) -> IndependentOutputs:
+        """Load a directory written by :meth:`save`, checking what every file says it is.
+
+        ``kind``: the expected model kind; by default the directory's name when it is a
+        known kind (``run/gp/`` must hold a GP). Raises ``ArtifactError`` naming the file
+        for a malformed manifest, a file of another kind, output or feature set, a hash
+        mismatch or non-finite parameters.
+        """
+        from bayesmpc.io import sha256_file
+        from bayesmpc.learning.registry import known_kinds
+
         directory = Path(directory)
-        manifest = read_json(directory / "model.json")
-        if manifest.get("manifest_version") != MANIFEST_VERSION:
+        path = directory / "model.json"
+        if kind is None and directory.name in known_kinds():
+            kind = directory.name
+        manifest = read_json(path)
+        if not isinstance(manifest, dict):
+            raise ArtifactError(f"{path} is not a model manifest (expected a JSON object)")
+        version = manifest.get("manifest_version")
+        if version not in (1, MANIFEST_VERSION):
             raise ArtifactError(
-                f"{directory}/model.json has manifest_version "
-                f"{manifest.get('manifest_version')!r}, expected {MANIFEST_VERSION}"
+                f"{path} has manifest_version {version!r}, expected 1 or {MANIFEST_VERSION}"
             )
-        models, names = [], []
-        for entry in manifest["outputs"]:
+        outputs = manifest.get("outputs")
+        if not isinstance(outputs, list) or not outputs:
+            raise ArtifactError(f"{path}: 'outputs' must be a non-empty list")
+        features = manifest.get("features")
+        if version >= 2:
+            if kind is not None and manifest.get("kind") != kind:
+                raise ArtifactError(
+                    f"{path} holds a {manifest.get('kind')!r} model, but {directory} must hold "
+                    f"a {kind!r} model (folders swapped or copied?)"
+                )
+            if not isinstance(features, list) or not all(isinstance(f, str) for f in features):
+                raise ArtifactError(f"{path}: 'features' must be a list of names")
+        models, names, labels = [], [], []
+        for i, entry in enumerate(outputs):
+            if not isinstance(entry, dict) or not {"name", "kind", "file"} <= set(entry):
+                raise ArtifactError(f"{path}: outputs[{i}] needs 'name', 'kind' and 'file'")
             file = str(entry["file"])
-            if "/" in file or "\\" in file or file.startswith("."):
-                raise ArtifactError(f"model file name {file!r} must be a plain name")
-            models.append(regressor_class(entry["kind"]).load(directory / file))
+            if "/" in file or "\\" in file or file.startswith(".") or not file:
+                raise ArtifactError(f"{path}: model file name {file!r} must be a plain name")
+            if kind is not None and entry["kind"] != kind:
+                raise ArtifactError(
+                    f"{path}: output {entry['name']!r} is a {entry['kind']!r} model, but "
+                    f"{directory} must hold a {kind!r} model"
+                )
+            try:
+                klass = regressor_class(str(entry["kind"]))
+            except ValueError as exc:
+                raise ArtifactError(f"{path}: {exc}") from exc
+            expect = None
+            if version >= 2:
+                header = directory / f"{file}.json"
+                if header.is_file() and sha256_file(header) != entry.get("sha256"):
+                    raise ArtifactError(
+                        f"{header} does not match its manifest {path} (SHA-256 differs): "
+                        "the file was replaced or edited"
+                    )
+                expect = {
+                    "kind": entry["kind"],
+                    "output": entry["name"],
+                    "features": features,
+                    "label": entry.get("label"),
+                }
+            models.append(klass.load(directory / file, expect=expect))
             names.append(str(entry["name"]))
-        return cls(models, names)
+            labels.append(entry.get("label"))
+        try:
+            return cls(models, names, feature_names=features, label_names=labels)
+        except ValueError as exc:
+            raise ArtifactError(f"{path}: {exc}") from exc

@@ -19,6 +19,8 @@ def closed_loop_figure(wwtp: WWTPSettings, trajectories: Mapping[str, object]):
     t = first.t
     start = wwtp.funnel.start_time
     tb = t[t >= start]
+    if tb.size == 0:  # the loop ends before the band starts: no band, no zoom
+        return _without_band(fig, ax, ax_u, trajectories, wwtp)
     lo, hi = funnel_bounds(wwtp, tb)
     ax.fill_between(tb, lo, hi, color="0.85", label="biomass band", zorder=0)
     ax.axhline(wwtp.x_ref[0], color="0.4", ls=":", lw=1, label="$X_{ref}$")
@@ -40,4 +42,19 @@ def closed_loop_figure(wwtp: WWTPSettings, trajectories: Mapping[str, object]):
     ax_u.set_ylabel("flow F [L/d]")
     ax_u.set_xlabel("time [d]")
     ax.set_title("Closed loop: biomass and the chance-constrained band (same noise for all)")
+    return fig
+
+
+def _without_band(fig, ax, ax_u, trajectories: Mapping[str, object], wwtp: WWTPSettings):
+    ax.axhline(wwtp.x_ref[0], color="0.4", ls=":", lw=1, label="$X_{ref}$")
+    for name, traj in trajectories.items():
+        (line,) = ax.plot(traj.t, traj.x[:, 0], lw=1.3, label=name)
+        ax_u.step(traj.t[:-1], traj.u[:, 0], where="post", lw=1.1, color=line.get_color())
+    ax.set_ylabel("biomass X [mg/L]")
+    ax.legend(loc="upper left", ncol=2, fontsize=8)
+    ax_u.set_ylabel("flow F [L/d]")
+    ax_u.set_xlabel("time [d]")
+    ax.set_title(
+        f"Closed loop: biomass (ends before the band starts at {wwtp.funnel.start_time:g} d)"
+    )
     return fig

@@ -94,7 +94,7 @@ class Trajectory:
         """Load a trajectory written by :meth:`save`."""
         from bayesmpc.io import load_artifact
 
-        meta, arrays = load_artifact(path, "trajectory")
+        meta, arrays = load_artifact(path, "trajectory", finite=False)
         return cls(
             **arrays,
             state_names=tuple(meta["state_names"]),

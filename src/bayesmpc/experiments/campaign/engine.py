@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from bayesmpc.errors import SchedulerUnreachableError
 from bayesmpc.experiments.campaign.constants import EpisodeFn
 from bayesmpc.experiments.campaign.payload import (
     ModelPayload,
@@ -114,14 +115,56 @@ def run_task(
 # ------------------------------------------------------------------------ cluster
 
 
+SCHEDULER_TIMEOUT_S = float(os.environ.get("BAYESMPC_SCHEDULER_TIMEOUT", "30"))
+"""Seconds to wait for a scheduler given by address (``BAYESMPC_SCHEDULER_TIMEOUT``)."""
+
+
+def _probe_scheduler(address: str) -> None:
+    """Fail fast (``SchedulerUnreachableError``) when nothing listens at a tcp:// address."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address)
+    if parts.scheme != "tcp":
+        return
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError as exc:
+        raise SchedulerUnreachableError(f"bad scheduler address {address!r}: {exc}") from exc
+    if not host or port is None:
+        raise SchedulerUnreachableError(
+            f"scheduler address {address!r} needs a host and a port, e.g. tcp://host:8786"
+        )
+    try:
+        with socket.create_connection((host, port), timeout=min(SCHEDULER_TIMEOUT_S, 10.0)):
+            pass
+    except OSError as exc:
+        raise SchedulerUnreachableError(
+            f"cannot reach the Dask scheduler at {address}: {exc.strerror or exc}"
+        ) from exc
+
+
 @contextlib.contextmanager
 def open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
     """A ``distributed.Client`` and its label: the scheduler address, or ``"local"``."""
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
-        with Client(scheduler, timeout="30s") as client:
-            client.wait_for_workers(1, timeout=120)
+        _probe_scheduler(scheduler)
+        try:
+            client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s")
+        except (OSError, TimeoutError) as exc:
+            raise SchedulerUnreachableError(
+                f"cannot reach the Dask scheduler at {scheduler} within "
+                f"{SCHEDULER_TIMEOUT_S} s: {exc}"
+            ) from exc
+        with client:
+            try:
+                client.wait_for_workers(1, timeout=120)
+            except (OSError, TimeoutError) as exc:
+                raise SchedulerUnreachableError(
+                    f"the Dask scheduler at {scheduler} has no worker after 120 s"
+                ) from exc
             yield client, str(scheduler)
         return
     with (

@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from bayesmpc.errors import ComputationError
 from bayesmpc.experiments.campaign.constants import (
     CAMPAIGN_DIR,
     CONFIDENCE,
@@ -55,7 +56,7 @@ CLI_HELP = (
 )
 
 
-class CampaignIncompleteError(RuntimeError):
+class CampaignIncompleteError(ComputationError):
     """Some runs could not be completed; the finished ones are recorded (rerun to resume)."""
 
 
