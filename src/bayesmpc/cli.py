@@ -17,6 +17,7 @@ from pathlib import Path
 
 from bayesmpc import __version__
 from bayesmpc.errors import (
+    EXIT_COMPUTATION,
     EXIT_FILESYSTEM,
     EXIT_INPUT,
     EXIT_INTERNAL,
@@ -444,6 +445,8 @@ def exit_code_for(exc: BaseException) -> int:
         return EXIT_FILESYSTEM
     if isinstance(exc, ValueError | TypeError):
         return EXIT_INPUT
+    if isinstance(exc, OverflowError | FloatingPointError):  # in a model evaluation
+        return EXIT_COMPUTATION
     return EXIT_INTERNAL
 
 
@@ -473,6 +476,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif isinstance(exc, OSError) and exc.filename is not None:
             what = exc.strerror or type(exc).__name__
             message = f"{what}: {exc.filename}"
+        elif isinstance(exc, OverflowError | FloatingPointError):
+            message = f"numerical failure ({type(exc).__name__}: {_one_line(exc)})"
         elif code == EXIT_INTERNAL:
             message = f"internal error {type(exc).__name__}: {_one_line(exc)} (rerun with --debug)"
         else:

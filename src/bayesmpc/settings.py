@@ -8,12 +8,59 @@ used by ``bayesmpc config show``. Unknown keys are rejected when loading.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from pathlib import Path
 from typing import Any, Self
 
 import tomli_w
+
+from bayesmpc.errors import ConfigError, MissingInputError
+
+_TYPE_NAMES = {
+    bool: "a boolean (true or false)",
+    int: "an integer",
+    float: "a number",
+    str: "a string",
+}
+
+
+def _check_scalar(where: str, hint: type, value: Any) -> Any:
+    """``value`` checked strictly against a scalar ``hint`` (booleans are not numbers)."""
+    if hint is bool:
+        ok = isinstance(value, bool)
+    elif hint is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif hint is float:
+        if isinstance(value, str) and value in ("inf", "-inf"):
+            return float(value)
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        if ok and math.isnan(float(value)):
+            raise ConfigError(f"{where}: expected a number, got nan")
+        value = float(value) if ok else value
+    elif hint is str:
+        ok = isinstance(value, str)
+    else:  # pragma: no cover - every settings field has one of the types above
+        return value
+    if not ok:
+        raise ConfigError(
+            f"{where}: expected {_TYPE_NAMES[hint]}, got {type(value).__name__} {value!r}"
+        )
+    return value
+
+
+def _check_value(where: str, hint: Any, value: Any) -> Any:
+    """``value`` checked against a settings field's type hint; raises ``ConfigError``."""
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        elem = args[0] if args else Any
+        return tuple(_check_value(f"{where}[{i}]", elem, v) for i, v in enumerate(value))
+    if isinstance(hint, type):
+        return _check_scalar(where, hint, value)
+    return value
 
 
 def setting(default: Any, doc: str) -> Any:
@@ -56,26 +103,42 @@ class Settings:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None = None) -> Self:
-        """Build from a (possibly partial) dict; missing keys keep their defaults."""
-        data = dict(data or {})
+    def from_dict(cls, data: dict[str, Any] | None = None, where: str = "") -> Self:
+        """Build from a (possibly partial) dict; missing keys keep their defaults.
+
+        Types are strict (a boolean must be ``true``/``false``, a list a list, a number
+        a number) and every error is a ``ConfigError`` naming ``where`` (e.g. the file),
+        the section and the key.
+        """
+        data = {} if data is None else data
+        section = where or cls.__name__
+        if not isinstance(data, dict):
+            raise ConfigError(
+                f"{section}: expected a table of settings, got {type(data).__name__} {data!r}"
+            )
         hints = typing.get_type_hints(cls)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise ValueError(
-                f"unknown setting(s) {', '.join(unknown)} for {cls.__name__}; "
+            raise ConfigError(
+                f"{section}: unknown setting(s) {', '.join(unknown)} for {cls.__name__}; "
                 f"known: {', '.join(sorted(names))}"
             )
         kwargs: dict[str, Any] = {}
         for name, value in data.items():
             hint = hints.get(name)
-            if isinstance(hint, type) and issubclass(hint, Settings) and isinstance(value, dict):
-                value = hint.from_dict(value)
-            elif isinstance(value, list):
-                value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+            key = f"{where}.{name}" if where else name
+            if isinstance(hint, type) and issubclass(hint, Settings):
+                value = hint.from_dict(value, where=key)
+            else:
+                value = _check_value(key, hint, value)
             kwargs[name] = value
-        return cls(**kwargs)
+        try:
+            return cls(**kwargs)
+        except ConfigError:
+            raise
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(f"{section}: {exc}") from exc
 
     def replace(self, **changes: Any) -> Self:
         """A copy with some fields changed (validated again)."""
@@ -90,9 +153,16 @@ class Settings:
         """Load from a TOML file (partial files override the defaults)."""
         path = Path(path)
         if not path.is_file():
-            raise FileNotFoundError(f"config file {path} does not exist")
-        with path.open("rb") as fh:
-            return cls.from_dict(tomllib.load(fh))
+            raise MissingInputError(f"config file {path} does not exist")
+        try:
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+        try:
+            return cls.from_dict(data)
+        except ConfigError as exc:
+            raise ConfigError(f"config file {path}: {exc}") from exc
 
     @classmethod
     def describe(cls, prefix: str = "") -> list[tuple[str, Any, str]]:

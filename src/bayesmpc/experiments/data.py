@@ -14,6 +14,7 @@ from tqdm.auto import tqdm
 
 from bayesmpc import __version__
 from bayesmpc.control.solvers import SOLVERS
+from bayesmpc.errors import DataError, MissingInputError
 from bayesmpc.experiments.case_study import NAMES, nominal_mpc, nominal_step, plant_step
 from bayesmpc.io import atomic_write_text, read_json, write_json
 from bayesmpc.settings import Settings, setting
@@ -141,14 +142,115 @@ def write_dataset(directory: str | os.PathLike, table: pd.DataFrame, summary: di
     write_json(directory / "dataset.json", meta)
 
 
+NONNEGATIVE = ("t", "X", "S", "F", "Sf", "X_next", "S_next")
+"""Columns that are physically >= 0: time, concentrations (mg/L) and the flow (L/d)."""
+INTEGER = ("run", "k")
+"""Columns of non-negative integers: the run index and the step within the run."""
+SPLITS = ("train", "test")
+MIN_TRAIN_ROWS = 2
+MIN_TEST_ROWS = 1
+
+
+def _show(value: object) -> str:
+    if isinstance(value, float | np.floating):
+        return f"{float(value):g}"
+    return repr(value)
+
+
+def _where(csv: Path, column: str, index: int) -> str:
+    # Row numbers count data rows from 1; the file's line is one more (the header).
+    return f"{csv}: column {column!r}, row {index + 1} (line {index + 2})"
+
+
+def validate_table(table: pd.DataFrame, csv: Path) -> pd.DataFrame:
+    """Check a transitions table column by column; returns it with numeric columns as floats.
+
+    Checks: the columns of :data:`COLUMNS`; every value of the numeric columns a
+    finite number; ``run`` and ``k`` non-negative integers; the columns of
+    :data:`NONNEGATIVE` >= 0; ``split`` one of :data:`SPLITS`; at least
+    :data:`MIN_TRAIN_ROWS` training and :data:`MIN_TEST_ROWS` test rows. Every error
+    is a ``DataError`` naming the file, the column and the (first) bad row.
+    """
+    missing = [c for c in COLUMNS if c not in table.columns]
+    if missing:
+        raise DataError(f"{csv} lacks column(s) {', '.join(missing)}; expected {','.join(COLUMNS)}")
+    if table.columns.duplicated().any():
+        dup = sorted(set(table.columns[table.columns.duplicated()]))
+        raise DataError(f"{csv} has duplicate column(s) {', '.join(dup)}")
+    out = table.copy()
+    for column in COLUMNS:
+        if column == "split":
+            continue
+        raw = table[column]
+        values = pd.to_numeric(raw, errors="coerce").astype(float)
+        bad = np.flatnonzero(~np.isfinite(values.to_numpy()))
+        if bad.size:
+            i = int(bad[0])
+            got = raw.iloc[i]
+            what = "an empty value" if pd.isna(got) else f"{_show(got)}, not a finite number"
+            raise DataError(f"{_where(csv, column, i)} holds {what} ({bad.size} bad row(s))")
+        if column in NONNEGATIVE or column in INTEGER:
+            neg = np.flatnonzero(values.to_numpy() < 0)
+            if neg.size:
+                i = int(neg[0])
+                raise DataError(
+                    f"{_where(csv, column, i)} is {_show(values.iloc[i])}; {column} must be >= 0 "
+                    f"({neg.size} negative row(s))"
+                )
+        if column in INTEGER:
+            frac = np.flatnonzero(values.to_numpy() != np.round(values.to_numpy()))
+            if frac.size:
+                i = int(frac[0])
+                raise DataError(
+                    f"{_where(csv, column, i)} is {_show(values.iloc[i])}, not an integer"
+                )
+        out[column] = values.astype("int64") if column in INTEGER else values
+    split = table["split"]
+    unknown = np.flatnonzero(~split.isin(SPLITS).to_numpy())
+    if unknown.size:
+        i = int(unknown[0])
+        raise DataError(
+            f"{_where(csv, 'split', i)} is {split.iloc[i]!r}; expected one of "
+            f"{', '.join(SPLITS)} ({unknown.size} bad row(s))"
+        )
+    for name, minimum in (("train", MIN_TRAIN_ROWS), ("test", MIN_TEST_ROWS)):
+        n = int((split == name).sum())
+        if n < minimum:
+            raise DataError(f"{csv} has {n} {name!r} row(s); at least {minimum} are needed")
+    return out
+
+
 def load_dataset(directory: str | os.PathLike) -> tuple[pd.DataFrame, dict]:
-    """Read a data set written by :func:`write_dataset`."""
+    """Read and validate a data set written by :func:`write_dataset`.
+
+    ``dataset.csv`` is checked by :func:`validate_table`, and its row and split counts
+    against ``dataset.json`` (a truncated or edited file is caught); every error is a
+    ``DataError`` naming the file, column and row.
+    """
     directory = Path(directory)
     csv = directory / "dataset.csv"
     if not csv.is_file():
-        raise FileNotFoundError(f"no dataset.csv in {directory}; run `bayesmpc generate-data`")
-    table = pd.read_csv(csv)
-    missing = set(COLUMNS) - set(table.columns)
-    if missing:
-        raise ValueError(f"{csv} lacks columns {sorted(missing)}")
-    return table, read_json(directory / "dataset.json")
+        raise MissingInputError(f"no dataset.csv in {directory}; run `bayesmpc generate-data`")
+    try:
+        table = pd.read_csv(csv, dtype={"split": str}, keep_default_na=True)
+    except pd.errors.EmptyDataError as exc:
+        raise DataError(f"{csv} is empty") from exc
+    except (pd.errors.ParserError, UnicodeDecodeError, ValueError) as exc:
+        raise DataError(f"{csv} is not a readable CSV table: {' '.join(str(exc).split())}") from exc
+    if len(table) == 0:
+        raise DataError(f"{csv} has a header but no rows")
+    table = validate_table(table, csv)
+    meta = read_json(directory / "dataset.json")
+    if not isinstance(meta, dict):
+        raise DataError(f"{directory / 'dataset.json'} is not a JSON object")
+    for key, what, n in (
+        ("n_points", "rows", len(table)),
+        ("n_train", "'train' rows", int((table["split"] == "train").sum())),
+        ("n_test", "'test' rows", int((table["split"] == "test").sum())),
+    ):
+        if key in meta and meta[key] != n:
+            raise DataError(
+                f"{csv} has {n} {what} but {directory / 'dataset.json'} records "
+                f"{key} = {meta[key]!r}: the table was truncated or edited"
+            )
+    return table, meta
