@@ -746,3 +746,13 @@ def test_scheduler_probe_is_fast(monkeypatch) -> None:
     with contextlib.suppress(SchedulerUnreachableError):
         _probe_scheduler("inproc://whatever")  # other schemes are left to Dask
     assert EXIT_SCHEDULER == 7 and EXIT_ARTIFACT == 3
+
+
+def test_reliability_doc_lists_every_fault() -> None:
+    doc = (Path(__file__).parents[1] / "docs" / "reliability.md").read_text()
+    for fault in FAULTS:
+        assert f"| {fault.id} |" in doc, fault.id
+    from bayesmpc.errors import EXIT_CODES
+
+    for code in EXIT_CODES:
+        assert f"\n| {code} |" in doc, code

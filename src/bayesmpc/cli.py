@@ -129,7 +129,7 @@ def _cmd_generate_data(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from bayesmpc.experiments.config import load_config
-    from bayesmpc.experiments.train import train_models, training_arrays
+    from bayesmpc.experiments.train import fit_models, save_models, training_arrays
     from bayesmpc.rundir import run_lock
 
     cfg = load_config(args.config)
@@ -137,8 +137,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     kinds = args.model  # validated by the parser: known kinds, no duplicates
     with run_lock(out, "train", subdirs=kinds):
         X, Y = training_arrays(args.data)  # validates dataset.csv before anything is written
-        for kind in kinds:
-            _, summary = train_models(args.data, kind, out, cfg.training, X=X, Y=Y)
+        fitted = [fit_models(args.data, kind, cfg.training, X=X, Y=Y) for kind in kinds]
+        for bundle, summary in fitted:  # written only after every model is fitted
+            kind = summary["model"]
+            save_models(bundle, summary, out)
             for name, info in summary["outputs"].items():
                 print(
                     f"{kind} {name}: {info.get('n_train', summary['n_train_points'])} points, "

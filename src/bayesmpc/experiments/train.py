@@ -102,15 +102,14 @@ def training_arrays(
     return part[list(FEATURES)].to_numpy(float), part[[f"d_{o}" for o in OUTPUTS]].to_numpy(float)
 
 
-def train_models(
+def fit_models(
     data_dir: str | os.PathLike,
     kind: str,
-    out_dir: str | os.PathLike,
     settings: TrainingSettings | None = None,
     X: np.ndarray | None = None,
     Y: np.ndarray | None = None,
 ) -> tuple[IndependentOutputs, dict[str, Any]]:
-    """Fit one ``kind`` model per output and write ``out_dir/<kind>/`` with ``summary.json``."""
+    """Fit one ``kind`` model per output (nothing is written); returns (bundle, summary)."""
     settings = settings or TrainingSettings()
     check_choice("model", kind, known_kinds())
     if X is None or Y is None:
@@ -124,13 +123,65 @@ def train_models(
     bundle = IndependentOutputs(
         models, OUTPUTS, feature_names=FEATURES, label_names=[f"d_{o}" for o in OUTPUTS]
     )
-    target = Path(out_dir) / kind
-    bundle.save(target)
     summary = {
         "model": kind,
         "n_train_points": int(X.shape[0]),
         "settings": settings.to_dict(),
         "outputs": per_output,
     }
-    write_json(target / "summary.json", summary)
+    return bundle, summary
+
+
+def save_models(
+    bundle: IndependentOutputs, summary: dict[str, Any], out_dir: str | os.PathLike
+) -> Path:
+    """Write ``out_dir/<kind>/`` (model files and ``summary.json``) as one unit.
+
+    The folder is written under a hidden temporary name and then renamed into place,
+    so ``<kind>/`` holds either the old model or the complete new one.
+    """
+    import shutil
+    import tempfile
+
+    out_dir = Path(out_dir)
+    kind = summary["model"]
+    target = out_dir / kind
+    if target.exists() and not target.is_dir():
+        raise NotADirectoryError(f"model directory {target} exists and is not a directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out_dir, prefix=f".{kind}.new-"))
+    try:
+        tmp.chmod(0o777 & ~_umask())
+        bundle.save(tmp)
+        write_json(tmp / "summary.json", summary)
+        old = None
+        if target.exists():
+            old = Path(tempfile.mkdtemp(dir=out_dir, prefix=f".{kind}.old-"))
+            os.replace(target, old / kind)
+        os.replace(tmp, target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def train_models(
+    data_dir: str | os.PathLike,
+    kind: str,
+    out_dir: str | os.PathLike,
+    settings: TrainingSettings | None = None,
+    X: np.ndarray | None = None,
+    Y: np.ndarray | None = None,
+) -> tuple[IndependentOutputs, dict[str, Any]]:
+    """Fit one ``kind`` model per output and write ``out_dir/<kind>/`` with ``summary.json``."""
+    bundle, summary = fit_models(data_dir, kind, settings, X, Y)
+    save_models(bundle, summary, out_dir)
     return bundle, summary
