@@ -1,7 +1,21 @@
 """Suite-wide fixtures."""
 
+import os
+
 import pytest
 from threadpoolctl import threadpool_limits
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_temp_root(tmp_path_factory):
+    """Commands run in-process keep their temporary files out of the user's cache folder."""
+    old = os.environ.get("BAYESMPC_TMP")
+    os.environ["BAYESMPC_TMP"] = str(tmp_path_factory.mktemp("bayesmpc-tmp"))
+    yield
+    if old is None:
+        os.environ.pop("BAYESMPC_TMP", None)
+    else:
+        os.environ["BAYESMPC_TMP"] = old
 
 
 @pytest.fixture(autouse=True, scope="session")

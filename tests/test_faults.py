@@ -756,3 +756,26 @@ def test_reliability_doc_lists_every_fault() -> None:
 
     for code in EXIT_CODES:
         assert f"\n| {code} |" in doc, code
+
+
+def test_temporary_files_live_in_one_folder_and_are_pruned(tmp_path: Path, monkeypatch) -> None:
+    import subprocess
+    import sys
+    import tempfile
+
+    from bayesmpc.cli import _scoped_tempdir
+
+    monkeypatch.setenv("BAYESMPC_TMP", str(tmp_path))
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    stale = tmp_path / f"run-{int(dead.stdout)}-abc" / "bayesmpc_jit_x"
+    stale.mkdir(parents=True)
+    with _scoped_tempdir():
+        inside = Path(tempfile.mkdtemp(prefix="bayesmpc_jit_"))
+        assert inside.parent.parent == tmp_path and os.environ["TMPDIR"] == str(inside.parent)
+    assert not stale.parent.exists()  # the ended command's folder is gone
+    assert inside.exists()  # this process's folder stays until it has ended

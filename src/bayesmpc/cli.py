@@ -2,17 +2,22 @@
 
 Every failure ends in one line on stderr, ``bayesmpc COMMAND: error: MESSAGE``, and
 an exit code from :data:`bayesmpc.errors.EXIT_CODES` (see ``docs/reliability.md``);
-``--debug`` (or ``BAYESMPC_DEBUG=1``) adds the traceback.
+``--debug`` (or ``BAYESMPC_DEBUG=1``) adds the traceback. Temporary files of a
+command (JIT build folders, the scratch space of local Dask workers) live in one
+cache folder (:func:`temp_root`); the folders of ended commands are removed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import shutil
 import sys
+import tempfile
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 from bayesmpc import __version__
@@ -452,6 +457,74 @@ def exit_code_for(exc: BaseException) -> int:
     return EXIT_INTERNAL
 
 
+def temp_root() -> Path:
+    """The one folder that holds the temporary files of bayesmpc commands.
+
+    ``BAYESMPC_TMP`` if set, else ``$XDG_CACHE_HOME/bayesmpc/tmp`` (default
+    ``~/.cache/bayesmpc/tmp``).
+    """
+    if os.environ.get("BAYESMPC_TMP"):
+        return Path(os.environ["BAYESMPC_TMP"])
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "bayesmpc" / "tmp"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _prune(root: Path) -> None:
+    """Remove the folders of commands whose process has ended."""
+    for entry in root.glob("run-*-*"):
+        try:
+            pid = int(entry.name.split("-")[1])
+        except (IndexError, ValueError):
+            continue
+        if pid != os.getpid() and not _alive(pid):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _scoped_tempdir() -> Iterator[None]:
+    """Point the command's temporary files (JIT build folders, the scratch space of local
+    Dask workers) at ``temp_root()/run-<pid>-*``; folders of ended commands are removed.
+
+    CasADi deletes its build products when the process exits; the next command removes
+    the folder that is left.
+    """
+    try:
+        root = temp_root()
+        root.mkdir(parents=True, exist_ok=True)
+        _prune(root)
+        base = tempfile.mkdtemp(dir=root, prefix=f"run-{os.getpid()}-")
+    except OSError:  # no usable cache folder: keep the system's temporary directory
+        yield
+        return
+    saved_env, saved_dir = os.environ.get("TMPDIR"), tempfile.tempdir
+    os.environ["TMPDIR"] = base
+    tempfile.tempdir = base
+    try:
+        yield
+    finally:
+        tempfile.tempdir = saved_dir
+        if saved_env is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = saved_env
+        compile_module = sys.modules.get("bayesmpc.control.compile")
+        jit_dir = getattr(compile_module, "_jit_directory", None)
+        if jit_dir is not None and hasattr(jit_dir, "cache_clear"):
+            jit_dir.cache_clear()  # the next command gets a fresh build folder
+        with contextlib.suppress(OSError):
+            os.rmdir(base)  # empty unless something still uses it
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``bayesmpc`` command: one line on stderr and an exit code per error."""
     parser = build_parser()
@@ -459,7 +532,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = bool(getattr(args, "debug", False)) or os.environ.get("BAYESMPC_DEBUG") == "1"
     prefix = f"bayesmpc {args.command}: error:"
     try:
-        return int(args.handler(args))
+        with _scoped_tempdir():
+            return int(args.handler(args))
     except KeyboardInterrupt:
         if debug:
             traceback.print_exc()
