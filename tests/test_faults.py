@@ -197,6 +197,13 @@ def edit_header(kind: str, output: str, fn: Callable[[dict], None]) -> Callable[
     return apply
 
 
+def other_features(run: Path) -> None:
+    """A consistent GP folder whose model takes the features in another order."""
+    for output in "XS":
+        edit_header("gp", output, lambda d: d["describes"].update(features=["S", "X"]))(run)
+    edit_json("gp/model.json", lambda d: d.update(features=["S", "X"]))(run)
+
+
 def only_results(run: Path) -> None:
     for p in list(run.iterdir()):
         shutil.rmtree(p) if p.is_dir() else p.unlink()
@@ -471,6 +478,13 @@ FAULTS = [
         EVAL,
         3,
         "describes features",
+    ),
+    Fault(
+        "manifest and headers of other features",
+        other_features,
+        EVAL,
+        3,
+        "is used with features ['X', 'S']",
     ),
     Fault(
         "edited output header",

@@ -130,7 +130,7 @@ def load_models(
         check_choice("model", kind, MODEL_KINDS)
         if kind not in present:
             raise FileNotFoundError(f"no trained {kind} model: {run_dir / kind / 'model.json'}")
-        bundle = IndependentOutputs.load(run_dir / kind)
+        bundle = IndependentOutputs.load(run_dir / kind, features=FEATURES)
         if bundle.output_names != OUTPUTS or bundle.n_features != len(FEATURES):
             raise ValueError(
                 f"{run_dir / kind} predicts {bundle.output_names} from {bundle.n_features} "

@@ -149,6 +149,8 @@ def save_models(
     if target.exists() and not target.is_dir():
         raise NotADirectoryError(f"model directory {target} exists and is not a directory")
     out_dir.mkdir(parents=True, exist_ok=True)
+    for leftover in out_dir.glob(f".{kind}.new-*"):  # of a killed earlier save
+        shutil.rmtree(leftover, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(dir=out_dir, prefix=f".{kind}.new-"))
     try:
         tmp.chmod(0o777 & ~_umask())

@@ -137,17 +137,24 @@ class IndependentOutputs:
         )
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, kind: str | None = None) -> IndependentOutputs:
+    def load(
+        cls,
+        directory: str | os.PathLike,
+        kind: str | None = None,
+        features: Sequence[str] | None = None,
+    ) -> IndependentOutputs:
         """Load a directory written by :meth:`save`, checking what every file says it is.
 
         ``kind``: the expected model kind; by default the directory's name when it is a
         known kind (``run/gp/`` must hold a GP). Raises ``ArtifactError`` naming the file
         for a malformed manifest, a file of another kind, output or feature set, a hash
-        mismatch or non-finite parameters.
+        mismatch or non-finite parameters. ``features``: the feature names the caller
+        feeds the model (checked against format 2 files).
         """
         from bayesmpc.io import sha256_file
         from bayesmpc.learning.registry import known_kinds
 
+        features_expected = features
         directory = Path(directory)
         path = directory / "model.json"
         if kind is None and directory.name in known_kinds():
@@ -172,6 +179,11 @@ class IndependentOutputs:
                 )
             if not isinstance(features, list) or not all(isinstance(f, str) for f in features):
                 raise ArtifactError(f"{path}: 'features' must be a list of names")
+            if features_expected is not None and features != list(features_expected):
+                raise ArtifactError(
+                    f"{path}: the model takes features {features}, but it is used with "
+                    f"features {list(features_expected)}"
+                )
         models, names, labels = [], [], []
         for i, entry in enumerate(outputs):
             if not isinstance(entry, dict) or not {"name", "kind", "file"} <= set(entry):
