@@ -721,6 +721,11 @@ def test_outputs_get_the_umask_mode(run: Path) -> None:
     finally:
         os.umask(old)
     assert (run / "shared.json").stat().st_mode & 0o777 == 0o644
+    mask = os.umask(0o022)
+    os.umask(mask)
+    for path in (run / "gp", run / "gp" / "output_X.npz", run / "dataset.csv"):
+        want = (0o777 if path.is_dir() else 0o666) & ~mask
+        assert path.stat().st_mode & 0o777 == want, path
 
 
 def test_partial_closed_loop_merges_and_other_settings_go_beside(run: Path, capsys) -> None:

@@ -25,12 +25,14 @@ def fake_episode(
     kill_run: int | None = None,
     fail_run: int | None = None,
     sleep_s: float = 0.2,
+    all_solves_fail: bool = False,
 ) -> dict[str, Any]:
     """Deterministic results from (controller, seed, run) after a short sleep.
 
     Each call leaves ``marker_dir/calls/<name>__<run>__<uuid>``. With ``kill_run`` the
     first call for that run SIGKILLs its own worker process (``marker_dir/killed``
-    tells later calls it already happened); run ``fail_run`` always raises.
+    tells later calls it already happened); run ``fail_run`` always raises. With
+    ``all_solves_fail`` every step reports a failed solve.
     """
     for kind, bundle in models.items():  # the models arrived by value and loaded
         if not isinstance(bundle, IndependentOutputs):
@@ -62,7 +64,7 @@ def fake_episode(
         "total_time_s": float(step_ms.sum() / 1e3),
         "median_step_ms": float(np.median(step_ms)),
         "p90_step_ms": float(np.percentile(step_ms, 90)),
-        "failures": 0,
+        "failures": n if all_solves_fail else 0,
         "soft_slack_max": 0.0,
         "n_steps": n,
         "X_near_edge": (1000.0 + rng.normal(0.0, 5.0, n + 1)).tolist(),

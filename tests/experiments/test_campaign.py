@@ -201,6 +201,26 @@ def test_failing_run_raises_incomplete_and_keeps_the_others(run_dir, tmp_path, c
     assert not (run / "campaign.json").exists()
 
 
+def test_campaign_whose_solves_all_failed_is_an_error(run_dir, tmp_path, cluster):
+    from bayesmpc.errors import ComputationError
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir / "gp", run / "gp")
+    episode = functools.partial(fake_episode, sleep_s=0.0, all_solves_fail=True)
+    with pytest.raises(ComputationError, match=r"every one of the 80 MPC solves of .*'nominal'"):
+        run_campaign(
+            run,
+            2,
+            "nominal",
+            seed=0,
+            scheduler=cluster.scheduler_address,
+            progress=False,
+            episode_fn=episode,
+        )
+    assert len(_lines(run / "campaign" / "runs.jsonl")) == 2  # the runs are kept
+    assert not (run / "campaign.json").exists()
+
+
 # ------------------------------------------------------------------- run log
 
 

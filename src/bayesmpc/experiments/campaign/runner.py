@@ -203,6 +203,14 @@ def run_campaign(
             f"(first: {key}: {why}); the other {len(plan.wanted) - len(errors)} are in "
             f"{plan.runs_path}; rerun the same command to retry the missing ones"
         )
+    for c in plan.controllers:
+        results = [done[run_key(c, i)]["result"] for i in range(runs)]
+        n_steps = sum(int(r.get("n_steps", 0)) for r in results)
+        if n_steps and sum(int(r.get("failures", 0)) for r in results) >= n_steps:
+            raise ComputationError(
+                f"every one of the {n_steps} MPC solves of controller {c!r} in {runs} runs "
+                f"failed; the runs are in {plan.runs_path}, no {SUMMARY_FILE} was written"
+            )
     summary = {
         "kind": "campaign",
         "created": datetime.now(UTC).isoformat(),
