@@ -683,8 +683,12 @@ def test_fault_internal_error_and_debug(run: Path, capsys, monkeypatch) -> None:
     code, err = run_cli(["evaluate", "--run", str(run)], capsys)
     assert code == EXIT_INTERNAL and "internal error ZeroDivisionError" in err
     assert "--debug" in err and "Traceback" not in err
+    before = snapshot(run)
     code, err = run_cli(["evaluate", "--run", str(run), "--debug"], capsys)
     assert code == EXIT_INTERNAL and "Traceback" in err
+    code, err = run_cli(["--debug", "evaluate", "--run", str(run)], capsys)
+    assert code == EXIT_INTERNAL and "Traceback" in err
+    _assert_untouched(run, before)
 
 
 def test_fault_every_solve_failed(run: Path, capsys) -> None:
@@ -798,3 +802,66 @@ def test_temporary_files_live_in_one_folder_and_are_pruned(tmp_path: Path, monke
         assert inside.parent.parent == tmp_path and os.environ["TMPDIR"] == str(inside.parent)
     assert not stale.parent.exists()  # the ended command's folder is gone
     assert inside.exists()  # this process's folder stays until it has ended
+
+
+def test_format_1_model_files_still_load(run: Path) -> None:
+    """Files written before the self-describing format load (kind and arrays checked)."""
+    from bayesmpc.learning.multi_output import IndependentOutputs
+
+    new = IndependentOutputs.load(run / "gp")
+    for output in "XS":
+        header = json.loads((run / "gp" / f"output_{output}.json").read_text())
+        header["format_version"] = 1
+        del header["describes"], header["npz_sha256"]
+        (run / "gp" / f"output_{output}.json").write_text(json.dumps(header))
+    manifest = json.loads((run / "gp" / "model.json").read_text())
+    manifest = {
+        "manifest_version": 1,
+        "outputs": [{k: e[k] for k in ("name", "kind", "file")} for e in manifest["outputs"]],
+    }
+    (run / "gp" / "model.json").write_text(json.dumps(manifest))
+    old = IndependentOutputs.load(run / "gp")
+    X = np.array([[1000.0, 100.0], [900.0, 120.0]])
+    np.testing.assert_array_equal(old.predict(X)[0], new.predict(X)[0])
+    # ... and a format 1 BNN in the gp/ folder is still refused by its kind.
+    shutil.rmtree(run / "bnn")
+    shutil.copytree(run / "gp", run / "bnn")
+    from bayesmpc.errors import ArtifactError
+
+    with pytest.raises(ArtifactError, match="must hold a 'bnn' model"):
+        IndependentOutputs.load(run / "bnn")
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_fault_signal_during_generate_data(run: Path, signame: str, tmp_path: Path) -> None:
+    """Ctrl-C or ``kill`` in the middle of the work: exit 130, one line, nothing changed."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    before = snapshot(run)
+    env = {**os.environ, "BAYESMPC_TMP": str(tmp_path / "tmp")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "bayesmpc.cli", "generate-data", "--out", str(run), "--quiet"],
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+    try:
+        lock = run / LOCK_NAME
+        deadline = time.monotonic() + 600  # a loaded machine starts slowly
+        while b"generate-data" not in (lock.read_bytes() if lock.exists() else b""):
+            assert proc.poll() is None and time.monotonic() < deadline, "did not start"
+            time.sleep(0.1)
+        time.sleep(1.0)  # inside the simulation (IPOPT catches a plain KeyboardInterrupt)
+        proc.send_signal(getattr(signal, signame))
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    err = err.decode()
+    assert proc.returncode == EXIT_INTERRUPTED, err
+    assert "interrupted" in err and "Traceback" not in err
+    _assert_untouched(run, before)
+    assert not [p for p in run.iterdir() if p.name.endswith(".tmp")]

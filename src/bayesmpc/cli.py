@@ -30,6 +30,7 @@ from bayesmpc.errors import (
     BayesMPCError,
     InputError,
 )
+from bayesmpc.interrupt import handling_signals
 
 Handler = Callable[[argparse.Namespace], int]
 MODEL_KINDS = ("gp", "sparse-gp", "bnn")
@@ -532,7 +533,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     debug = bool(getattr(args, "debug", False)) or os.environ.get("BAYESMPC_DEBUG") == "1"
     prefix = f"bayesmpc {args.command}: error:"
     try:
-        with _scoped_tempdir():
+        with _scoped_tempdir(), handling_signals():
             return int(args.handler(args))
     except KeyboardInterrupt:
         if debug:

@@ -9,6 +9,7 @@ import casadi as ca
 import numpy as np
 from tqdm.auto import tqdm
 
+from bayesmpc import interrupt
 from bayesmpc.simulation.trajectory import Trajectory
 from bayesmpc.validation import as_finite_array, check_int, check_positive
 
@@ -60,6 +61,7 @@ def simulate(
         t = times[k]
         p = np.atleast_1d(np.asarray(disturbance(t), dtype=float))
         u = np.atleast_1d(np.asarray(controller.make_step(x, p, t), dtype=float))
+        interrupt.check()  # a Ctrl-C caught inside the solver still stops the loop
         stats = getattr(controller, "stats", None)
         if stats is not None:
             solve_time[k], iters[k] = stats.solve_time_s, stats.iterations
