@@ -20,7 +20,7 @@ code   meaning
 6      the computation failed (e.g. every MPC solve of a closed loop failed,
        some campaign runs failed)
 7      the Dask scheduler could not be reached
-130    interrupted (Ctrl-C / SIGINT); finished stages and runs are kept
+130    interrupted (Ctrl-C / SIGINT, or SIGTERM); finished stages and runs are kept
 =====  ==========================================================================
 """
 
@@ -45,7 +45,7 @@ EXIT_CODES: dict[int, str] = {
     EXIT_FILESYSTEM: "file system error: permission denied, read-only, disk full",
     EXIT_COMPUTATION: "the computation failed (all solves failed, campaign runs failed)",
     EXIT_SCHEDULER: "the Dask scheduler could not be reached",
-    EXIT_INTERRUPTED: "interrupted (Ctrl-C); finished work is kept",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C or SIGTERM); finished work is kept",
 }
 """Every exit code of the ``bayesmpc`` command and what it means."""
 
