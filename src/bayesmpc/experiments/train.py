@@ -15,6 +15,7 @@ from bayesmpc.io import write_json
 from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.multi_output import IndependentOutputs
 from bayesmpc.learning.registry import known_kinds, regressor_class
+from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice
 
@@ -52,8 +53,15 @@ class TrainingSettings(Settings):
         (6.0, 6.0), "Gamma (shape, rate) hyperprior on the noise precision of BNN_S"
     )
     seed: int = setting(0, "seed of restarts, inducing-point initialization and PBP")
+    support_lengthscale: float = setting(
+        0.05,
+        "length scale of the data-support deficit (caution), standardized features; "
+        "see bayesmpc.learning.support",
+    )
 
     def validate(self) -> None:
+        if not self.support_lengthscale > 0:
+            raise ValueError(f"support_lengthscale must be > 0, got {self.support_lengthscale}")
         if len(self.gp_noise_variance) != len(OUTPUTS):
             raise ValueError(f"gp_noise_variance needs {len(OUTPUTS)} entries")
         for name in ("bnn_weight_prior", "bnn_noise_prior_X", "bnn_noise_prior_S"):
@@ -121,7 +129,8 @@ def train_models(
         model = make_regressor(kind, j, settings).fit(X, Y[:, j])
         per_output[name] = {**model.summary(), "fit_seconds": time.perf_counter() - tic}
         models.append(model)
-    bundle = IndependentOutputs(models, OUTPUTS)
+    support = support_from_training(X, Y, lengthscale=settings.support_lengthscale)
+    bundle = IndependentOutputs(models, OUTPUTS, support)
     target = Path(out_dir) / kind
     bundle.save(target)
     summary = {
@@ -129,6 +138,33 @@ def train_models(
         "n_train_points": int(X.shape[0]),
         "settings": settings.to_dict(),
         "outputs": per_output,
+        "support": support.to_dict(),
     }
     write_json(target / "summary.json", summary)
     return bundle, summary
+
+
+def ensure_support(
+    bundle: IndependentOutputs,
+    model_dir: str | os.PathLike,
+    data_dir: str | os.PathLike,
+    lengthscale: float | None = None,
+) -> IndependentOutputs:
+    """Give ``bundle`` the data support of the training split of ``data_dir`` if it has none.
+
+    Models trained before the support existed get it computed from the same training
+    inputs and labels and written to ``model_dir/support.{json,npz}``. A support of a
+    different ``lengthscale`` (if given) is rebuilt.
+    """
+    if bundle.support is not None and (
+        lengthscale is None or bundle.support.lengthscale == lengthscale
+    ):
+        return bundle
+    X, Y = training_arrays(data_dir)
+    support = support_from_training(
+        X, Y, lengthscale=lengthscale or TrainingSettings().support_lengthscale
+    )
+    support.save(Path(model_dir) / "support")
+    bundle.support = support
+    bundle._casadi.clear()
+    return bundle

@@ -13,6 +13,7 @@ import numpy as np
 from bayesmpc.io import ArtifactError, read_json, write_json
 from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.registry import regressor_class
+from bayesmpc.learning.support import DataSupport
 from bayesmpc.validation import as_finite_array
 
 MANIFEST_VERSION = 1
@@ -23,9 +24,18 @@ class IndependentOutputs:
 
     ``predict`` returns arrays of shape (n, n_outputs); ``to_casadi`` maps a (d,1)
     input to a (n_outputs,1) mean and a (n_outputs,1) latent variance.
+
+    ``support`` is an optional :class:`~bayesmpc.learning.support.DataSupport` of the
+    training inputs; it is saved as ``support.json`` + ``support.npz`` next to the
+    models and used by :meth:`to_casadi` only when asked (``caution=True``).
     """
 
-    def __init__(self, models: Sequence[Regressor], output_names: Sequence[str]) -> None:
+    def __init__(
+        self,
+        models: Sequence[Regressor],
+        output_names: Sequence[str],
+        support: DataSupport | None = None,
+    ) -> None:
         if len(models) != len(output_names) or not models:
             raise ValueError(
                 f"models and output_names must be non-empty and of equal length, got "
@@ -39,7 +49,12 @@ class IndependentOutputs:
             raise ValueError(f"all output models must take the same inputs, got sizes {dims}")
         self.models = tuple(models)
         self.output_names = tuple(output_names)
-        self._casadi: dict[bool, ca.Function] = {}
+        if support is not None and (
+            support.n_features != self.n_features or support.n_outputs != len(self.models)
+        ):
+            raise ValueError("support must have the models' inputs and outputs")
+        self.support = support
+        self._casadi: dict[tuple[bool, bool], ca.Function] = {}
 
     @property
     def n_features(self) -> int:
@@ -68,19 +83,32 @@ class IndependentOutputs:
         preds = [m.predict(X, include_noise=include_noise) for m in self.models]
         return np.column_stack([p[0] for p in preds]), np.column_stack([p[1] for p in preds])
 
-    def to_casadi(self, include_noise: bool = False) -> ca.Function:
-        """CasADi function ``x -> (mean, var)``, both (n_outputs, 1)."""
-        if include_noise not in self._casadi:
+    def to_casadi(self, include_noise: bool = False, caution: bool = False) -> ca.Function:
+        """CasADi function ``x -> (mean, var)``, both (n_outputs, 1).
+
+        ``caution=True`` adds the data-support inflation ``c δ(x)`` of :attr:`support`
+        to the variance (``ValueError`` if there is none).
+        """
+        key = (bool(include_noise), bool(caution))
+        if key not in self._casadi:
+            if caution:
+                if self.support is None:
+                    raise ValueError(
+                        "caution needs the model's data support (support.json); "
+                        "run `bayesmpc train` or `bayesmpc evaluate` to write it"
+                    )
+                self._casadi[key] = self.support.wrap(self.to_casadi(include_noise))
+                return self._casadi[key]
             x = ca.SX.sym("x", self.n_features)
             outs = [m.to_casadi(include_noise)(x) for m in self.models]
-            self._casadi[include_noise] = ca.Function(
+            self._casadi[key] = ca.Function(
                 "mismatch",
                 [x],
                 [ca.vertcat(*[o[0] for o in outs]), ca.vertcat(*[o[1] for o in outs])],
                 ["x"],
                 ["mean", "var"],
             )
-        return self._casadi[include_noise]
+        return self._casadi[key]
 
     def save(self, directory: str | os.PathLike) -> None:
         """Write one artifact per output plus ``model.json`` (the manifest) into ``directory``."""
@@ -90,6 +118,8 @@ class IndependentOutputs:
         directory.mkdir(parents=True, exist_ok=True)
         for name, model in zip(self.output_names, self.models, strict=True):
             model.save(directory / f"output_{name}")
+        if self.support is not None:
+            self.support.save(directory / "support")
         write_json(
             directory / "model.json",
             {
@@ -118,4 +148,7 @@ class IndependentOutputs:
                 raise ArtifactError(f"model file name {file!r} must be a plain name")
             models.append(regressor_class(entry["kind"]).load(directory / file))
             names.append(str(entry["name"]))
-        return cls(models, names)
+        support = None
+        if (directory / "support.json").is_file():
+            support = DataSupport.load(directory / "support")
+        return cls(models, names, support)
