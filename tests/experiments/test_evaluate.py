@@ -120,3 +120,52 @@ def test_missing_models_are_clear_errors(run, tmp_path) -> None:
 def test_cli_reports_errors(tmp_path, capsys) -> None:
     assert main(["evaluate", "--run", str(tmp_path)]) == 2
     assert "no trained model" in capsys.readouterr().err
+
+
+def test_open_loop_steps_bands(metrics, run) -> None:
+    steps = metrics["open_loop_steps"]
+    lo, hi = steps["setup"]["steady_state_F_range"]
+    assert lo <= hi
+    assert set(steps["targets"]) == {"0.6", "0.8", "0.9", "1"}
+    for entry in steps["targets"].values():
+        assert entry["outside_data"] == (not lo <= entry["F"] <= hi)
+        for kind in MODEL_KINDS:
+            assert 0 <= entry["support_deficit"][kind] <= 1
+            for state in OUTPUTS:
+                e = entry["systems"][f"nominal+{kind}"][state]
+                for key in ("coverage", "coverage_caution", "coverage_latent"):
+                    assert 0 <= e[key] <= 1
+                # caution only adds variance
+                assert e["mean_std_caution"] >= e["mean_std"] - 1e-9
+                assert e["coverage_caution"] >= e["coverage"]
+    table = pd.read_csv(run / "open_loop_steps.csv")
+    assert {"target_F", "t", "system", "caution", "X_mean", "X_std"} <= set(table.columns)
+    for name in ("step_bands_X", "step_bands_S", "step_targets"):
+        assert (run / "figures" / f"{name}.png").is_file()
+    for kind in MODEL_KINDS:
+        assert (run / kind / "support.json").is_file()
+
+
+def test_predictive_rollout_is_the_linear_recursion() -> None:
+    import casadi as ca
+
+    from bayesmpc.control.hybrid import HybridModel, state_features
+    from bayesmpc.experiments.evaluate import band_coverage, predictive_rollout, state_std
+
+    x, u, p = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("p", 1)
+    A = np.array([[0.9, 0.1], [0.0, 0.8]])
+    nominal = ca.Function("f", [x, u, p], [ca.DM(A) @ x + ca.vertcat(u, p)])
+    z = ca.SX.sym("z", 2)
+    mismatch = ca.Function("d", [z], [ca.vertcat(0.5, 0.0), ca.vertcat(0.04, 0.01)])
+    hm = HybridModel(nominal, mismatch, np.eye(2), np.array([0.01, 0.0]), state_features(2, 1))
+    mean, sig = predictive_rollout(hm, np.array([1.0, 2.0]), 0.3, 0.1, 5)
+    S, m = np.zeros((2, 2)), np.array([1.0, 2.0])
+    for k in range(5):
+        m = A @ m + np.array([0.3 + 0.5, 0.1])
+        S = A @ S @ A.T + np.diag([0.05, 0.01])
+        np.testing.assert_allclose(mean[k + 1], m)
+        np.testing.assert_allclose(sig[k + 1], [S[0, 0], S[1, 0], S[1, 1]], atol=1e-14)
+    std = state_std(sig, 2)
+    np.testing.assert_allclose(std[-1], np.sqrt(np.diag(S)))
+    plant = mean[:, 0] + 1.96 * std[:, 0] * np.array([0, 0.5, 0.9, 1.1, 2.0, 0.1])
+    assert band_coverage(plant, mean[:, 0], std[:, 0], 0.95) == pytest.approx(3 / 5)

@@ -74,6 +74,9 @@ class ClosedLoopSettings(Settings):
         "zero-order",
         "chance-constraint tightening: zero-order (back-offs along the last plan) or full",
     )
+    caution: bool = setting(
+        False, "inflate the learned variance away from the training inputs (learning/support.py)"
+    )
 
     def validate(self) -> None:
         check_positive("days", self.days)
@@ -117,11 +120,13 @@ def _model_for(name: str, models: dict[str, IndependentOutputs]) -> IndependentO
     return models[kind]
 
 
-def hybrid_model(wwtp: WWTPSettings, bundle: IndependentOutputs) -> HybridModel:
+def hybrid_model(
+    wwtp: WWTPSettings, bundle: IndependentOutputs, caution: bool = False
+) -> HybridModel:
     """The case study's hybrid model: B = I, features = states, Σ^w = diag(noise_std²)."""
     return HybridModel(
         nominal=nominal_step(wwtp),
-        mismatch=bundle.to_casadi(include_noise=False),
+        mismatch=bundle.to_casadi(include_noise=False, caution=caution),
         B=np.eye(2),
         sigma_w=np.array(wwtp.noise_std) ** 2,
         feature_map=state_features(2, 1),
@@ -138,7 +143,7 @@ def build_controller(
     if name == "nominal":
         step = nominal_step(wwtp)
     else:
-        hm = hybrid_model(wwtp, _model_for(name, models))
+        hm = hybrid_model(wwtp, _model_for(name, models), cl.caution)
         step = hm.mean_step()
         if name.startswith("smpc-"):
             propagation = hm.propagation()

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -52,9 +52,10 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import fsolve
 
+from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.experiments.case_study import UNITS, nominal_step, plant_step
 from bayesmpc.experiments.data import load_dataset
-from bayesmpc.experiments.train import FEATURES, OUTPUTS, training_arrays
+from bayesmpc.experiments.train import FEATURES, OUTPUTS, ensure_support, training_arrays
 from bayesmpc.io import atomic_write_text, write_json
 from bayesmpc.learning.metrics import (
     calibration_curve,
@@ -67,7 +68,13 @@ from bayesmpc.learning.multi_output import IndependentOutputs
 from bayesmpc.learning.scaling import Standardizer
 from bayesmpc.settings import Settings, setting
 from bayesmpc.systems.wwtp import WWTPSettings, contois_plant
-from bayesmpc.validation import check_choice, check_int, check_positive
+from bayesmpc.validation import (
+    check_choice,
+    check_int,
+    check_nonnegative,
+    check_positive,
+    check_probability,
+)
 
 if TYPE_CHECKING:
     from bayesmpc.experiments.config import CaseStudyConfig
@@ -91,6 +98,16 @@ class EvaluationSettings(Settings):
     step_influent: float = setting(
         5500.0, "constant influent substrate S_f of the step response, mg/L"
     )
+    step_targets: tuple[float, ...] = setting(
+        (0.6, 0.8, 0.9, 1.0),
+        "inputs F of the multi-step predictive-band study, L/d (each from step_from)",
+    )
+    steady_after: float = setting(
+        30.0,
+        "training samples from this time on (d) count as steady state; their F range "
+        "decides whether a step target lies inside the data",
+    )
+    band_level: float = setting(0.95, "central probability of the predictive bands")
     heatmap_resolution: int = setting(120, "grid points per axis of the std heat maps")
     heatmap_padding: float = setting(
         0.05, "heat-map region: data range padded by this fraction per side (not below 0)"
@@ -100,6 +117,12 @@ class EvaluationSettings(Settings):
         for name in ("step_from", "step_to", "step_days", "step_influent"):
             check_positive(name, getattr(self, name))
         check_int("heatmap_resolution", self.heatmap_resolution, minimum=2)
+        if not self.step_targets:
+            raise ValueError("step_targets must name at least one input F")
+        for value in self.step_targets:
+            check_positive("step_targets", value)
+        check_nonnegative("steady_after", self.steady_after)
+        check_probability("band_level", self.band_level)
         if not 0 <= self.heatmap_padding < 1:
             raise ValueError(f"heatmap_padding must lie in [0, 1), got {self.heatmap_padding}")
 
@@ -311,6 +334,191 @@ def open_loop_table(
     return pd.DataFrame(table)
 
 
+# -- multi-step predictive distributions --------------------------------------------------
+def predictive_rollout(
+    hm: HybridModel, x0: np.ndarray, u: float, p: float, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (n+1, nx) and covariance ``vech`` (n+1, nx(nx+1)/2) of ``n`` open-loop steps.
+
+    Exactly the stochastic MPC's prediction: the mean by ``hm.mean_step()`` and the
+    covariance by the linearized recursion ``hm.propagation().function()`` along that
+    mean, from Σ_0 = 0 (the initial state is known).
+    """
+    step, prop = hm.mean_step(), hm.propagation().function()
+    nx = x0.size
+    means, sig = np.empty((n + 1, nx)), np.zeros((n + 1, nx * (nx + 1) // 2))
+    means[0] = x0
+    for k in range(n):
+        x = means[k]
+        if not np.all(np.isfinite(x)):
+            means[k + 1], sig[k + 1] = np.nan, np.nan
+            continue
+        means[k + 1] = np.asarray(step(x, u, p), dtype=float).ravel()
+        sig[k + 1] = np.asarray(prop(x, u, p, sig[k]), dtype=float).ravel()
+    return means, sig
+
+
+def state_std(sigma_vech: np.ndarray, nx: int) -> np.ndarray:
+    """Standard deviation of each state (n, nx) from covariance ``vech`` rows (n, n_vech)."""
+    from bayesmpc.control.propagation import vech_indices
+
+    idx = vech_indices(nx)
+    cols = [idx.index((i, i)) for i in range(nx)]
+    return np.sqrt(np.maximum(sigma_vech[:, cols], 0.0))
+
+
+def band_coverage(plant: np.ndarray, mean: np.ndarray, std: np.ndarray, level: float) -> float:
+    """Fraction of samples k = 1..n where the plant lies in ``mean ± Φ⁻¹((1+level)/2) std``."""
+    from scipy.stats import norm
+
+    q = float(norm.ppf(0.5 + level / 2))
+    err, half = np.abs(plant[1:] - mean[1:]), q * std[1:]
+    ok = np.isfinite(err) & (err <= half * (1 + 1e-12))
+    return float(np.mean(ok))
+
+
+def steady_state_range(data_dir: str | os.PathLike, after: float) -> tuple[float, float]:
+    """Range (L/d) of F over the TRAIN split's samples with t >= ``after`` (d).
+
+    A data set shorter than ``after`` (a quick run) falls back to every training sample.
+    """
+    table, _ = load_dataset(data_dir)
+    train = table[table["split"] == "train"]
+    part = train[train["t"] >= after]
+    if part.empty:
+        part = train
+    return float(part["F"].min()), float(part["F"].max())
+
+
+def step_band_study(
+    wwtp: WWTPSettings,
+    settings: EvaluationSettings,
+    models: dict[str, IndependentOutputs],
+    F_range: tuple[float, float],
+) -> tuple[dict[str, Any], pd.DataFrame]:
+    """Open-loop steps to every ``settings.step_targets``, with each hybrid model's band.
+
+    Returns ``(metrics, table)``. ``metrics = {"setup": ..., "targets": {F: entry}}``
+    where ``entry`` has ``F``, ``outside_data``, ``plant_steady_state``,
+    ``support_deficit`` (of the plant's steady state, per model) and ``systems``:
+    ``{"nominal": {state: {"rmse", "final_error"}}, "nominal+<kind>": {state: {"rmse",
+    "final_error", "coverage", "coverage_caution", "coverage_latent",
+    "coverage_caution_latent", "mean_std", "mean_std_caution", "final_std",
+    "final_std_caution"}}}`` (mg/L; coverage over t = dt .. step_days; ``_latent``:
+    the band without the process noise Σ^w, i.e. the learned model's own uncertainty).
+    ``table`` holds every trajectory in long form.
+    """
+    from bayesmpc.experiments.closed_loop import hybrid_model
+
+    n = round(settings.step_days / wwtp.dt)
+    t = np.arange(n + 1) * wwtp.dt
+    level = settings.band_level
+    targets: dict[str, Any] = {}
+    rows = []
+    for F in settings.step_targets:
+        sub = EvaluationSettings(**{**settings.to_dict(), "step_to": float(F)})
+        _, x0, traj = step_response(wwtp, sub, {})
+        plant, nominal = traj["plant"], traj["nominal"]
+        xs_ss = plant_steady_state(wwtp, float(F), settings.step_influent)
+        systems: dict[str, Any] = {
+            "nominal": {
+                s: {
+                    "rmse": _finite_or_none(np.sqrt(np.mean((nominal[:, j] - plant[:, j]) ** 2))),
+                    "final_error": _finite_or_none(nominal[-1, j] - plant[-1, j]),
+                }
+                for j, s in enumerate(OUTPUTS)
+            }
+        }
+        deficits = {}
+        base = {"target_F": float(F), "t": t}
+        rows.append(
+            pd.DataFrame(
+                {
+                    **base,
+                    "system": "plant",
+                    "caution": False,
+                    **{f"{s}_mean": plant[:, j] for j, s in enumerate(OUTPUTS)},
+                    **{f"{s}_std": 0.0 for s in OUTPUTS},
+                }
+            )
+        )
+        rows.append(
+            pd.DataFrame(
+                {
+                    **base,
+                    "system": "nominal",
+                    "caution": False,
+                    **{f"{s}_mean": nominal[:, j] for j, s in enumerate(OUTPUTS)},
+                    **{f"{s}_std": 0.0 for s in OUTPUTS},
+                }
+            )
+        )
+        for kind, bundle in models.items():
+            entry: dict[str, dict[str, Any]] = {s: {} for s in OUTPUTS}
+            for caution, noise in ((False, True), (True, True), (False, False), (True, False)):
+                hm = hybrid_model(wwtp, bundle, caution=caution)
+                if not noise:
+                    hm = replace(hm, sigma_w=np.zeros_like(hm.sigma_w))
+                mean, sig = predictive_rollout(hm, x0, float(F), settings.step_influent, n)
+                std = state_std(sig, len(OUTPUTS))
+                tag = ("_caution" if caution else "") + ("" if noise else "_latent")
+                if not noise:
+                    for j, s in enumerate(OUTPUTS):
+                        entry[s][f"coverage{tag}"] = band_coverage(
+                            plant[:, j], mean[:, j], std[:, j], level
+                        )
+                    continue
+                for j, s in enumerate(OUTPUTS):
+                    err = mean[:, j] - plant[:, j]
+                    entry[s]["rmse"] = _finite_or_none(np.sqrt(np.mean(err**2)))
+                    entry[s]["final_error"] = _finite_or_none(err[-1])
+                    entry[s][f"coverage{tag}"] = band_coverage(
+                        plant[:, j], mean[:, j], std[:, j], level
+                    )
+                    entry[s][f"mean_std{tag}"] = _finite_or_none(np.mean(std[1:, j]))
+                    entry[s][f"final_std{tag}"] = _finite_or_none(std[-1, j])
+                rows.append(
+                    pd.DataFrame(
+                        {
+                            **base,
+                            "system": f"nominal+{kind}",
+                            "caution": caution,
+                            **{f"{s}_mean": mean[:, j] for j, s in enumerate(OUTPUTS)},
+                            **{f"{s}_std": std[:, j] for j, s in enumerate(OUTPUTS)},
+                        }
+                    )
+                )
+            systems[f"nominal+{kind}"] = entry
+            if bundle.support is not None:
+                deficits[kind] = float(bundle.support.deficit(xs_ss[None, :])[0])
+        targets[f"{float(F):g}"] = {
+            "F": float(F),
+            "outside_data": not (F_range[0] <= F <= F_range[1]),
+            "plant_steady_state": dict(zip(OUTPUTS, xs_ss.tolist(), strict=True)),
+            "support_deficit": deficits,
+            "systems": systems,
+        }
+    setup = {
+        "F_before": settings.step_from,
+        "Sf": settings.step_influent,
+        "days": float(t[-1]),
+        "n_steps": n,
+        "band_level": level,
+        "steady_state_F_range": list(F_range),
+        "steady_after_days": settings.steady_after,
+        "units": {"states": UNITS["X"], "F": UNITS["F"], "time": "d"},
+        "band": (
+            "mean by HybridModel.mean_step, covariance by HybridModel.propagation() "
+            "(the stochastic MPC's linearized recursion, incl. process noise Σ^w), Σ_0 = 0"
+        ),
+        "coverage": "fraction of samples t = dt .. days with the noise-free plant in the band",
+        "caution": "variance inflated by the data support (bayesmpc.learning.support)",
+        "outside_data": "target F outside the F range of the training samples at t >= steady_after",
+        "support_deficit": "deficit (0 on the data .. 1 far) of the plant's steady state at F",
+    }
+    return {"setup": setup, "targets": targets}, pd.concat(rows, ignore_index=True)
+
+
 # -- orchestration -------------------------------------------------------------------------
 def dataset_wwtp(data_dir: str | os.PathLike) -> WWTPSettings:
     """The case-study settings recorded in a data set's ``dataset.json``."""
@@ -388,6 +596,42 @@ def _step_plot(
     return save_figure(fig, fig_dir / "step_response")
 
 
+def _band_plots(
+    steps: dict,
+    table: pd.DataFrame,
+    models: dict[str, IndependentOutputs],
+    settings: EvaluationSettings,
+    F_range: tuple[float, float],
+    fig_dir: Path,
+) -> list[Path]:
+    from bayesmpc.report.figures import save_figure, step_bands_figure, step_targets_figure
+
+    paths = []
+    for state in OUTPUTS:
+        fig = step_bands_figure(
+            table,
+            state,
+            list(models),
+            MODEL_LABELS,
+            steps["targets"],
+            settings.band_level,
+            ylabel=f"{_STATE_NAMES[state]} {state} [{UNITS[state]}]",
+            F_unit=UNITS["F"],
+        )
+        paths += save_figure(fig, fig_dir / f"step_bands_{state}")
+    fig = step_targets_figure(
+        steps["targets"],
+        list(models),
+        MODEL_LABELS,
+        F_range,
+        "X",
+        UNITS["X"],
+        settings.band_level,
+        F_unit=UNITS["F"],
+    )
+    return paths + save_figure(fig, fig_dir / "step_targets")
+
+
 def evaluate_run(
     run_dir: str | os.PathLike,
     config: CaseStudyConfig | None = None,
@@ -412,12 +656,17 @@ def evaluate_run(
         raise ValueError(f"the data set in {data_dir} has no test split")
     scaler = Standardizer.fit(Y_train, name="training labels")
     standardized, original, curves = split_metrics(bundles, X_test, Y_test, scaler)
+    for kind, bundle in bundles.items():
+        ensure_support(bundle, run_dir / kind, data_dir)
     step = step_response(wwtp, settings, bundles)
+    F_range = steady_state_range(data_dir, settings.steady_after)
+    steps, steps_table = step_band_study(wwtp, settings, bundles, F_range)
     metrics: dict[str, Any] = {
         **standardized,
         "standardized": standardized,
         "original": original,
         "open_loop": open_loop_metrics(step[0], step[1], step[2], settings),
+        "open_loop_steps": steps,
         "meta": {
             "models": list(bundles),
             "outputs": list(OUTPUTS),
@@ -439,8 +688,12 @@ def evaluate_run(
         run_dir / "open_loop.csv",
         open_loop_table(step[0], step[2], settings).to_csv(index=False, float_format="%.10g"),
     )
+    atomic_write_text(
+        run_dir / "open_loop_steps.csv", steps_table.to_csv(index=False, float_format="%.10g")
+    )
     if figures:
         fig_dir = run_dir / "figures"
+        _band_plots(steps, steps_table, bundles, settings, F_range, fig_dir)
         _calibration_plot(curves, standardized, fig_dir)
         _heatmap_plot(bundles, np.vstack([X_train, X_test]), X_train, settings, fig_dir)
         _step_plot(step[0], step[2], settings, fig_dir)
