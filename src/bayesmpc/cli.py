@@ -116,7 +116,38 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 f"{name:18s} {fmt(s['X']['final_error'], 9)} {fmt(s['S']['final_error'], 9)} "
                 f"{fmt(s['X']['rmse'], 8)} {fmt(s['S']['rmse'], 8)}"
             )
-    print(f"wrote {args.run}/metrics.json, calibration.csv, open_loop.csv and figures/")
+    steps = metrics["open_loop_steps"]
+    level = steps["setup"]["band_level"]
+    print(
+        f"open-loop steps: X RMSE [mg/L] and coverage of the plant's X by the {level:.0%} band "
+        "(without -> with caution); * = outside the data's steady-state F range"
+    )
+    for key, entry in steps["targets"].items():
+        flag = "*" if entry["outside_data"] else " "
+        parts = [f"nominal {fmt(entry['systems']['nominal']['X']['rmse'], 6)}"]
+        for name, s in entry["systems"].items():
+            if name != "nominal":
+                x = s["X"]
+                parts.append(
+                    f"{name.split('+', 1)[1]} {fmt(x['rmse'], 6)} "
+                    f"{x['coverage']:4.0%}->{x['coverage_caution']:4.0%}"
+                )
+        print(f"F = {key:4s}{flag} " + " | ".join(parts))
+    if "leave_one_run_out" in metrics:
+        loro = metrics["leave_one_run_out"]["standardized"]
+        print("leave-one-run-out, standardized units (random split in brackets):")
+        for model, per_output in loro.items():
+            for output, m in per_output.items():
+                r = metrics[model][output]
+                print(
+                    f"{model:10s} {output:6s} RMSE {m['rmse']:.4f} ({r['rmse']:.4f}) "
+                    f"NLL {m['nll']:.4f} ({r['nll']:.4f}) miscal. {m['miscalibration_area']:.4f} "
+                    f"({r['miscalibration_area']:.4f})"
+                )
+    print(
+        f"wrote {args.run}/metrics.json, calibration.csv, open_loop.csv, open_loop_steps.csv "
+        "and figures/"
+    )
     return 0
 
 

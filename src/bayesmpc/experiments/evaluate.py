@@ -55,8 +55,15 @@ from scipy.optimize import fsolve
 from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.experiments.case_study import UNITS, nominal_step, plant_step
 from bayesmpc.experiments.data import load_dataset
-from bayesmpc.experiments.train import FEATURES, OUTPUTS, ensure_support, training_arrays
-from bayesmpc.io import atomic_write_text, write_json
+from bayesmpc.experiments.train import (
+    FEATURES,
+    OUTPUTS,
+    TrainingSettings,
+    ensure_support,
+    make_regressor,
+    training_arrays,
+)
+from bayesmpc.io import atomic_write_text, read_json, write_json
 from bayesmpc.learning.metrics import (
     calibration_curve,
     gaussian_nll,
@@ -66,6 +73,7 @@ from bayesmpc.learning.metrics import (
 )
 from bayesmpc.learning.multi_output import IndependentOutputs
 from bayesmpc.learning.scaling import Standardizer
+from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.systems.wwtp import WWTPSettings, contois_plant
 from bayesmpc.validation import (
@@ -108,6 +116,11 @@ class EvaluationSettings(Settings):
         "decides whether a step target lies inside the data",
     )
     band_level: float = setting(0.95, "central probability of the predictive bands")
+    leave_one_run_out: bool = setting(
+        True,
+        "also evaluate leave-one-run-out: refit each model without one closed-loop run, "
+        "test on that whole run (one refit per run and model)",
+    )
     heatmap_resolution: int = setting(120, "grid points per axis of the std heat maps")
     heatmap_padding: float = setting(
         0.05, "heat-map region: data range padded by this fraction per side (not below 0)"
@@ -195,6 +208,96 @@ def split_metrics(
             original[kind][name] = output_metrics(Y_test[:, j], mean[:, j], var[:, j])
             curves[kind][name] = calibration_curve(Y_test[:, j], mean[:, j], var[:, j])
     return standardized, original, curves
+
+
+def model_training_settings(run_dir: str | os.PathLike, kind: str) -> TrainingSettings:
+    """The training settings recorded in ``run_dir/<kind>/summary.json`` (default if absent)."""
+    path = Path(run_dir) / kind / "summary.json"
+    if not path.is_file():
+        return TrainingSettings()
+    return TrainingSettings.from_dict(read_json(path).get("settings", {}))
+
+
+def leave_one_run_out(
+    data_dir: str | os.PathLike,
+    kinds: Sequence[str],
+    settings: dict[str, TrainingSettings],
+    scaler: Standardizer,
+) -> tuple[dict[str, Any], dict]:
+    """Leave-one-run-out metrics: ``(metrics, calibration curves)``.
+
+    For every closed-loop run ``r`` of the data set and every model kind, one model per
+    output is fitted on the TRAIN-split samples of the other runs (the random-split
+    training set minus run ``r``) with that model's recorded settings, and tested on
+    every sample of run ``r``. The held-out predictions of all runs are pooled:
+    ``metrics = {"standardized": {kind: {output: M}}, "original": {...},
+    "caution": {"standardized": ..., "original": ...}, "per_run_rmse":
+    {kind: {output: {run: rmse}}}, "support_deficit": {run: mean deficit}, "setup"}``
+    with ``M`` as in the random split (standardized by the full training split's
+    label statistics ``scaler``). ``caution`` uses the variance inflated by the data
+    support of each fold's training inputs (:mod:`bayesmpc.learning.support`).
+    """
+    table, _ = load_dataset(data_dir)
+    labels = [f"d_{o}" for o in OUTPUTS]
+    runs = sorted(int(r) for r in table["run"].unique())
+    if len(runs) < 2:
+        raise ValueError("leave-one-run-out needs at least two runs in the data set")
+    pooled: dict[str, dict[str, list]] = {k: {"y": [], "m": [], "v": [], "vc": []} for k in kinds}
+    per_run: dict[str, dict[str, dict[str, float]]] = {k: {o: {} for o in OUTPUTS} for k in kinds}
+    deficits: dict[str, float] = {}
+    for r in runs:
+        train = table[(table["run"] != r) & (table["split"] == "train")]
+        test = table[table["run"] == r]
+        X_tr, Y_tr = train[list(FEATURES)].to_numpy(float), train[labels].to_numpy(float)
+        X_te, Y_te = test[list(FEATURES)].to_numpy(float), test[labels].to_numpy(float)
+        support = None
+        for kind in kinds:
+            ts = settings[kind]
+            if support is None:
+                support = support_from_training(X_tr, Y_tr, lengthscale=ts.support_lengthscale)
+                deficits[str(r)] = float(np.mean(support.deficit(X_te)))
+            models = [
+                make_regressor(kind, j, ts).fit(X_tr, Y_tr[:, j]) for j in range(len(OUTPUTS))
+            ]
+            bundle = IndependentOutputs(models, OUTPUTS)
+            mean, var = bundle.predict(X_te, include_noise=True)
+            acc = pooled[kind]
+            acc["y"].append(Y_te)
+            acc["m"].append(mean)
+            acc["v"].append(var)
+            acc["vc"].append(support.inflate(var, X_te))
+            for j, o in enumerate(OUTPUTS):
+                per_run[kind][o][str(r)] = rmse(Y_te[:, j], mean[:, j])
+    out: dict[str, Any] = {"standardized": {}, "original": {}}
+    out["caution"] = {"standardized": {}, "original": {}}
+    curves: dict = {}
+    for kind in kinds:
+        Y, M, V, VC = (np.vstack(pooled[kind][key]) for key in ("y", "m", "v", "vc"))
+        Z, ZM = scaler.transform(Y), scaler.transform(M)
+        s2 = scaler.scale**2
+        for section, var in ((out, V), (out["caution"], VC)):
+            section["standardized"][kind] = {
+                o: output_metrics(Z[:, j], ZM[:, j], var[:, j] / s2[j])
+                for j, o in enumerate(OUTPUTS)
+            }
+            section["original"][kind] = {
+                o: output_metrics(Y[:, j], M[:, j], var[:, j]) for j, o in enumerate(OUTPUTS)
+            }
+        curves[kind] = {
+            o: calibration_curve(Y[:, j], M[:, j], V[:, j]) for j, o in enumerate(OUTPUTS)
+        }
+    out["per_run_rmse"] = per_run
+    out["support_deficit"] = deficits
+    out["setup"] = {
+        "runs": runs,
+        "train": "TRAIN-split samples of the other runs",
+        "test": "every sample of the held-out run",
+        "pooled": "metrics over the held-out predictions of all runs",
+        "standardized": "with the full training split's label statistics, as the random split",
+        "per_run_rmse": "original units, mg/L",
+        "support_deficit": "mean data-support deficit of the held-out run (fold's training inputs)",
+    }
+    return out, curves
 
 
 def calibration_table(curves: dict) -> pd.DataFrame:
@@ -548,27 +651,72 @@ def _calibration_plot(curves: dict, standardized: dict, fig_dir: Path) -> list[P
     return save_figure(fig, fig_dir / "calibration")
 
 
+def trained_points(bundle: IndependentOutputs, X_train: np.ndarray) -> tuple[np.ndarray, str]:
+    """(points in original units, label) a model was fitted on: the exact GP's subset, else all."""
+    first = bundle.models[0]
+    if first.kind == "gp":
+        Xg = first.training_inputs
+        return Xg, f"exact GP's training subset ({len(Xg)} points)"
+    return X_train, f"training points ({len(X_train)})"
+
+
+def inducing_points(bundle: IndependentOutputs) -> np.ndarray | None:
+    """The sparse GP's inducing inputs of its first output (original units), else None."""
+    first = bundle.models[0]
+    if first.kind != "sparse-gp":
+        return None
+    return first.feature_standardizer.inverse(first.inducing_inputs)
+
+
 def _heatmap_plot(
     models: dict[str, IndependentOutputs],
     X_all: np.ndarray,
     X_train: np.ndarray,
     settings: EvaluationSettings,
     fig_dir: Path,
+    zoom: np.ndarray | None = None,
 ) -> list[Path]:
+    """Heat maps over the data's range, or over a zoom around the points ``zoom`` (n, 2)."""
     from bayesmpc.report.figures import save_figure, std_heatmaps_figure
 
-    gx, gy = heatmap_grid(X_all, settings.heatmap_resolution, settings.heatmap_padding)
+    if zoom is None:
+        gx, gy = heatmap_grid(X_all, settings.heatmap_resolution, settings.heatmap_padding)
+    else:
+        steady = X_all[
+            (X_all[:, 0] >= zoom[:, 0].min() - 100) & (X_all[:, 1] <= zoom[:, 1].max() + 50)
+        ]
+        gx, gy = heatmap_grid(
+            np.vstack([zoom, steady]), settings.heatmap_resolution, settings.heatmap_padding
+        )
     maps = latent_std_maps(models, gx, gy)
+    points, markers, contour = {}, {}, {}
+    XX, YY = np.meshgrid(gx, gy)
+    grid = np.column_stack([XX.ravel(), YY.ravel()])
+    for kind, bundle in models.items():
+        label = MODEL_LABELS[kind]
+        points[label] = trained_points(bundle, X_train)
+        inducing = inducing_points(bundle)
+        if zoom is not None:
+            markers[label] = (zoom, "plant steady states of the step targets")
+        elif inducing is not None:
+            markers[label] = (inducing, "sparse GP inducing inputs")
+        if bundle.support is not None:
+            field = bundle.support.deficit(grid).reshape(XX.shape)
+            contour[label] = (field, 0.5, "data-support deficit δ = 0.5 (caution boundary)")
     fig = std_heatmaps_figure(
         gx,
         gy,
         {f"d_{o}": {MODEL_LABELS[k]: maps[o][k] for k in models} for o in OUTPUTS},
-        X_train,
+        points,
         xlabel=f"biomass X [{UNITS['X']}]",
         ylabel=f"substrate S [{UNITS['S']}]",
         units=UNITS["X"],
+        markers=markers,
+        contour=contour,
+        title="Predictive standard deviation (latent, without noise)"
+        + ("" if zoom is None else ": zoom on the steady states"),
     )
-    return save_figure(fig, fig_dir / "std_heatmaps")
+    return save_figure(fig, fig_dir / ("std_heatmaps" if zoom is None else "std_heatmaps_zoom"))
 
 
 def _step_plot(
@@ -661,12 +809,21 @@ def evaluate_run(
     step = step_response(wwtp, settings, bundles)
     F_range = steady_state_range(data_dir, settings.steady_after)
     steps, steps_table = step_band_study(wwtp, settings, bundles, F_range)
+    loro = loro_curves = None
+    if settings.leave_one_run_out:
+        loro, loro_curves = leave_one_run_out(
+            data_dir,
+            list(bundles),
+            {k: model_training_settings(run_dir, k) for k in bundles},
+            scaler,
+        )
     metrics: dict[str, Any] = {
         **standardized,
         "standardized": standardized,
         "original": original,
         "open_loop": open_loop_metrics(step[0], step[1], step[2], settings),
         "open_loop_steps": steps,
+        **({"leave_one_run_out": loro} if loro is not None else {}),
         "meta": {
             "models": list(bundles),
             "outputs": list(OUTPUTS),
@@ -684,6 +841,10 @@ def evaluate_run(
         },
     }
     atomic_write_text(run_dir / "calibration.csv", calibration_table(curves).to_csv(index=False))
+    if loro_curves is not None:
+        atomic_write_text(
+            run_dir / "calibration_loro.csv", calibration_table(loro_curves).to_csv(index=False)
+        )
     atomic_write_text(
         run_dir / "open_loop.csv",
         open_loop_table(step[0], step[2], settings).to_csv(index=False, float_format="%.10g"),
@@ -695,7 +856,12 @@ def evaluate_run(
         fig_dir = run_dir / "figures"
         _band_plots(steps, steps_table, bundles, settings, F_range, fig_dir)
         _calibration_plot(curves, standardized, fig_dir)
-        _heatmap_plot(bundles, np.vstack([X_train, X_test]), X_train, settings, fig_dir)
+        X_all = np.vstack([X_train, X_test])
+        _heatmap_plot(bundles, X_all, X_train, settings, fig_dir)
+        targets = np.array(
+            [list(e["plant_steady_state"].values()) for e in steps["targets"].values()]
+        )
+        _heatmap_plot(bundles, X_all, X_train, settings, fig_dir, zoom=targets)
         _step_plot(step[0], step[2], settings, fig_dir)
     write_json(run_dir / "metrics.json", metrics)
     return metrics

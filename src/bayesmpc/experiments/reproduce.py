@@ -284,7 +284,14 @@ def reproduce(
                     inputs=data_in,
                     outputs=[f"{kind}/model.json", f"{kind}/summary.json"],
                 )
-            figures = ["calibration", "std_heatmaps", "step_response"]
+            figures = [
+                "calibration",
+                "std_heatmaps",
+                "std_heatmaps_zoom",
+                "step_response",
+                "step_bands_X",
+                "step_targets",
+            ]
             step(
                 "evaluate",
                 {"evaluation": c.get("evaluation", {})},

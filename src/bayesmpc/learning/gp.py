@@ -339,6 +339,13 @@ class _GPBase(Regressor):
         return self._lml
 
     @property
+    def feature_standardizer(self) -> Standardizer:
+        """The standardization of the features (training statistics of all inputs)."""
+        self._require_fitted()
+        assert self._x_scaler is not None
+        return self._x_scaler
+
+    @property
     def n_train(self) -> int:
         """Number of training points actually used."""
         self._require_fitted()
@@ -459,6 +466,12 @@ class ExactGP(_GPBase):
 
     def _settings(self) -> dict[str, Any]:
         return {**super()._settings(), "subset_threshold": self.subset_threshold}
+
+    @property
+    def training_inputs(self) -> np.ndarray:
+        """Inputs the GP is conditioned on (its subset, if any), original units, (n, d)."""
+        self._require_fitted()
+        return self.feature_standardizer.inverse(self._X_train)
 
     def _fit(self, X: np.ndarray, y: np.ndarray) -> None:
         t0 = time.perf_counter()

@@ -191,20 +191,26 @@ def std_heatmaps_figure(
     gx: ArrayLike,
     gy: ArrayLike,
     maps: Mapping[str, Mapping[str, ArrayLike]],
-    points: ArrayLike,
+    points: ArrayLike | Mapping[str, tuple[ArrayLike, str]],
     xlabel: str,
     ylabel: str,
     units: str,
     point_label: str = "training points",
     log: bool = True,
     title: str = "Predictive standard deviation (latent, without noise)",
+    markers: Mapping[str, tuple[ArrayLike, str]] | None = None,
+    contour: Mapping[str, tuple[ArrayLike, float, str]] | None = None,
 ) -> Figure:
     """Heat maps of predictive standard deviations: one row per output, one column per model.
 
     ``maps[output][model]`` is an array (len(gy), len(gx)) in ``units`` over the grid
-    ``gx`` x ``gy``; ``points`` (n, 2) are drawn on top. Every row shares one colour
-    scale and one colour bar, so models are comparable per output; the scale is
-    logarithmic if ``log`` (standard deviations often span orders of magnitude).
+    ``gx`` x ``gy``. ``points`` (n, 2) are drawn on top of every panel, or, as a mapping
+    ``{model: (points, label)}``, each model's own training points. ``markers``
+    ``{model: (points, label)}`` adds highlighted points (e.g. inducing inputs);
+    ``contour`` ``{model: (field, level, label)}`` a contour line of ``field`` (same
+    grid) at ``level``. Every row shares one colour scale and one colour bar, so models
+    are comparable per output; the scale is logarithmic if ``log`` (standard
+    deviations often span orders of magnitude).
     """
     import numpy as np
     from matplotlib.colors import LogNorm, Normalize
@@ -219,7 +225,11 @@ def std_heatmaps_figure(
         sharex=True,
         sharey=True,
     )
-    points = np.asarray(points, dtype=float)
+    if isinstance(points, Mapping):
+        per_model = {m: (np.asarray(p, dtype=float), lab) for m, (p, lab) in points.items()}
+    else:
+        per_model = {m: (np.asarray(points, dtype=float), point_label) for m in models}
+    seen: set[str] = set()
     for r, output in enumerate(outputs):
         values = [np.asarray(maps[output][m], dtype=float) for m in models]
         lo = min(float(v.min()) for v in values)
@@ -231,16 +241,47 @@ def std_heatmaps_figure(
             mesh = ax.pcolormesh(
                 gx, gy, value, norm=norm, cmap="viridis", shading="nearest", rasterized=True
             )
+            pts, lab = per_model[model]
             ax.scatter(
-                points[:, 0],
-                points[:, 1],
-                s=1.0,
+                pts[:, 0],
+                pts[:, 1],
+                s=1.0 if len(pts) > 300 else 4.0,
                 c="w",
                 edgecolors="none",
-                alpha=0.5,
-                label=point_label if r == 0 and c == 0 else None,
+                alpha=0.5 if len(pts) > 300 else 0.9,
+                label=lab if r == 0 and lab not in seen else None,
                 rasterized=True,
             )
+            seen.add(lab)
+            if markers and model in markers:
+                mp, mlab = markers[model]
+                mp = np.asarray(mp, dtype=float)
+                ax.scatter(
+                    mp[:, 0],
+                    mp[:, 1],
+                    s=14,
+                    marker="x",
+                    c="tab:red",
+                    lw=0.8,
+                    label=mlab if r == 0 and mlab not in seen else None,
+                )
+                seen.add(mlab)
+            if contour and model in contour:
+                field, level, clab = contour[model]
+                ax.contour(
+                    gx,
+                    gy,
+                    np.asarray(field),
+                    levels=[level],
+                    colors="tab:orange",
+                    linewidths=0.9,
+                    linestyles="--",
+                )
+                if r == 0 and clab not in seen:
+                    ax.plot([], [], color="tab:orange", ls="--", lw=0.9, label=clab)
+                    seen.add(clab)
+            ax.set_xlim(float(np.min(gx)), float(np.max(gx)))
+            ax.set_ylim(float(np.min(gy)), float(np.max(gy)))
             ax.set_title(f"{model}: std of {output}", fontsize=9)
             if r == len(outputs) - 1:
                 ax.set_xlabel(xlabel)
@@ -253,15 +294,29 @@ def std_heatmaps_figure(
             if len(ticks) >= 2:
                 bar.set_ticks(ticks, labels=[f"{v:g}" for v in ticks])
                 bar.minorticks_off()
-    handles, labels = axes[0][0].get_legend_handles_labels()
+    handles, labels = [], []
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
     legend = fig.legend(
-        handles, labels, loc="outside lower center", markerscale=6, fontsize=8, frameon=False
+        handles,
+        labels,
+        loc="outside lower center",
+        markerscale=3,
+        fontsize=8,
+        frameon=False,
+        ncol=min(len(labels), 2),
     )
-    for handle in legend.legend_handles:
-        handle.set_facecolor("w")
-        handle.set_edgecolor("k")
-        handle.set_linewidth(0.5)
-        handle.set_alpha(1.0)
+    for handle, lab in zip(legend.legend_handles, labels, strict=True):
+        if "inducing" in lab or "support" in lab or "steady state" in lab or handle is None:
+            continue
+        if hasattr(handle, "set_facecolor"):
+            handle.set_facecolor("w")
+            handle.set_edgecolor("k")
+            handle.set_linewidth(0.5)
+            handle.set_alpha(1.0)
     fig.suptitle(title, fontsize=11)
     return fig
 

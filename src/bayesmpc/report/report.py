@@ -35,6 +35,22 @@ FIGURE_CAPTIONS = {
         "Open-loop step response without noise from the plant's steady state: the true "
         "plant, the nominal model, and the nominal model plus each learned mean."
     ),
+    "std_heatmaps_zoom": (
+        "The same heat maps zoomed on the steady states: each model's own training points "
+        "(the exact GP's subset), the plant's steady states of the step targets (crosses) "
+        "and the edge of the data support (δ = 0.5, dashed), beyond which caution inflates "
+        "the variance."
+    ),
+    "step_bands_X": (
+        "Multi-step predictive distributions of the biomass X for each step target (rows) and "
+        "hybrid model (columns), propagated as the stochastic MPC does: the hybrid mean and "
+        "the 95 % band without caution (dark) and with caution (light), against the true plant."
+    ),
+    "step_targets": (
+        "Open-loop biomass RMSE (left) and coverage of the plant's X by the 95 % band (right) "
+        "against the step target; the grey span is the F range of the training data at steady "
+        "state, the dotted line the 90 % coverage the caution must reach."
+    ),
     "closed_loop": (
         "Closed loop of every controller on the same influent and noise realization: biomass "
         "X with the band (grey), a zoom on the lower edge, and the flow rate F."
@@ -46,7 +62,8 @@ FIGURE_CAPTIONS = {
     ),
 }
 SECTION_FIGURES = {
-    "models": ("calibration", "std_heatmaps", "step_response"),
+    "models": ("calibration", "std_heatmaps", "std_heatmaps_zoom", "step_response"),
+    "trust": ("step_targets", "step_bands_X"),
     "closed_loop": ("closed_loop",),
     "timing": ("timing",),
 }
@@ -248,6 +265,161 @@ def _open_loop_table(open_loop: Mapping[str, Any]) -> Table | None:
         rows,
         [False, True, True, True, True],
     )
+
+
+def _steps_table(steps: Mapping[str, Any]) -> Table | None:
+    targets = steps.get("targets") if steps else None
+    if not targets:
+        return None
+    setup = steps.get("setup", {})
+    level = setup.get("band_level", 0.95)
+    rows = []
+    for entry in targets.values():
+        where = "outside" if entry.get("outside_data") else "inside"
+        nominal = entry["systems"]["nominal"]["X"]["rmse"]
+        for name, sysm in entry["systems"].items():
+            if name == "nominal":
+                continue
+            x = sysm["X"]
+            kind = name.split("+", 1)[1]
+            rows.append(
+                [
+                    f"{entry['F']:g}",
+                    where,
+                    fmt(entry.get("support_deficit", {}).get(kind), 2),
+                    MODEL_LABELS.get(kind, kind),
+                    _fixed(nominal),
+                    _fixed(x["rmse"]),
+                    f"{x['coverage']:.0%}",
+                    f"{x['coverage_caution']:.0%}",
+                    f"{x.get('coverage_latent', float('nan')):.0%}",
+                    _fixed(x["mean_std"]),
+                    _fixed(x["mean_std_caution"]),
+                ]
+            )
+    lo, hi = setup.get("steady_state_F_range", (None, None))
+    caption = (
+        f"Open-loop steps from F = {fmt(setup.get('F_before'))} L/d over {fmt(setup.get('days'))} "
+        f"d to each target; 'inside' means within the training data's steady-state F range "
+        f"[{fmt(lo)}, {fmt(hi)}] L/d. RMSE of X (mg/L) of the nominal and the hybrid mean; "
+        f"coverage of the plant's X by the {level:.0%} band of the stochastic MPC's propagation "
+        "without and with caution, and of the model-only band (without process noise); mean "
+        "band standard deviation (mg/L); δ: data-support deficit of the target's steady state."
+    )
+    return Table(
+        caption,
+        [
+            "F [L/d]",
+            "data",
+            "δ",
+            "model",
+            "nominal RMSE",
+            "hybrid RMSE",
+            "coverage",
+            "with caution",
+            "model-only",
+            "std",
+            "std, caution",
+        ],
+        rows,
+        [True, False, True, False, True, True, True, True, True, True, True],
+    )
+
+
+def _loro_table(metrics: Mapping[str, Any]) -> Table | None:
+    loro = metrics.get("leave_one_run_out")
+    if not loro:
+        return None
+    rows = []
+    for kind, per_output in loro["standardized"].items():
+        for out, m in per_output.items():
+            r = metrics.get(kind, {}).get(out, {})
+            c = loro.get("caution", {}).get("standardized", {}).get(kind, {}).get(out, {})
+            rows.append(
+                [
+                    MODEL_LABELS.get(kind, kind),
+                    f"d_{out}",
+                    fmt(r.get("rmse")),
+                    fmt(m.get("rmse")),
+                    fmt(r.get("nll")),
+                    fmt(m.get("nll")),
+                    fmt(r.get("miscalibration_area")),
+                    fmt(m.get("miscalibration_area")),
+                    fmt(m.get("coverage_90")),
+                    fmt(c.get("nll")),
+                    fmt(c.get("miscalibration_area")),
+                    fmt(c.get("coverage_90")),
+                ]
+            )
+    return Table(
+        "Random split (the paper's protocol) against leave-one-run-out (each closed-loop run "
+        "held out in turn, models refitted on the others' training samples): standardized "
+        "RMSE, NLL, miscalibration area and 90 % coverage; the last three columns with the "
+        "caution's inflated variance.",
+        [
+            "model",
+            "output",
+            "RMSE random",
+            "RMSE LORO",
+            "NLL random",
+            "NLL LORO",
+            "miscal. random",
+            "miscal. LORO",
+            "cov. 90 % LORO",
+            "NLL LORO, caution",
+            "miscal. LORO, caution",
+            "cov. 90 % LORO, caution",
+        ],
+        rows,
+        [False, False, *[True] * 10],
+    )
+
+
+def _reading_trust(metrics: Mapping[str, Any]) -> list[str]:
+    steps = metrics.get("open_loop_steps", {})
+    targets = steps.get("targets", {})
+    lines = []
+    for entry in targets.values():
+        where = "outside" if entry.get("outside_data") else "inside"
+        nominal = entry["systems"]["nominal"]["X"]["rmse"]
+        models = {k.split("+", 1)[1]: v["X"] for k, v in entry["systems"].items() if "+" in k}
+        worse = [MODEL_LABELS.get(k, k) for k, x in models.items() if x["rmse"] > nominal]
+        low = [
+            f"{MODEL_LABELS.get(k, k)} ({x['coverage_caution']:.0%})"
+            for k, x in models.items()
+            if x["coverage_caution"] < 0.9
+        ]
+        text = (
+            f"F = {entry['F']:g} L/d ({where} the data): "
+            + (
+                f"the {_names(worse)} hybrid mean is farther from the plant than the nominal model"
+                if worse
+                else "every hybrid mean is closer to the plant than the nominal model"
+            )
+            + f" (nominal X RMSE {nominal:.1f} mg/L); "
+            + (
+                f"with caution the 95 % band covers the plant's X on less than 90 % of the "
+                f"samples for {', '.join(low)}."
+                if low
+                else "with caution every band covers the plant's X on at least 90 % of the samples."
+            )
+        )
+        lines.append(text)
+    loro = metrics.get("leave_one_run_out", {}).get("standardized", {})
+    if loro:
+        parts = []
+        for kind, per_output in loro.items():
+            r = metrics.get(kind, {}).get("X", {}).get("rmse")
+            m = per_output.get("X", {}).get("rmse")
+            if r and m:
+                parts.append(f"{MODEL_LABELS.get(kind, kind)} {m / r:.2f}×")
+        if parts:
+            lines.append(
+                "Leave-one-run-out against the random split, ratio of the d_X test RMSE: "
+                + ", ".join(parts)
+                + " (above 1: the random split was optimistic)."
+            )
+    return lines
 
 
 def _system_label(name: str) -> str:
@@ -568,6 +740,7 @@ def build_document(out_dir: Path, results: Mapping[str, Any], quick: bool) -> li
     ]
     for title, lines in (
         ("Learned models", _reading_models(metrics)),
+        ("Trust at new operating points", _reading_trust(metrics)),
         ("Closed loop", _reading_closed_loop(cl)),
         ("Computation time", _reading_timing(timing)),
     ):
@@ -582,7 +755,14 @@ def build_document(out_dir: Path, results: Mapping[str, Any], quick: bool) -> li
     open_loop = _open_loop_table(metrics.get("open_loop", {}))
     if open_loop is not None:
         blocks.append(("table", open_loop))
+    loro = _loro_table(metrics)
+    if loro is not None:
+        blocks.append(("table", loro))
     blocks += _figure_blocks(SECTION_FIGURES["models"], figures)
+    steps = _steps_table(metrics.get("open_loop_steps", {}))
+    if steps is not None:
+        blocks += [("h2", "Trust at new operating points: multi-step bands"), ("table", steps)]
+        blocks += _figure_blocks(SECTION_FIGURES["trust"], figures)
     blocks += [("h2", "Closed-loop comparison"), ("table", _closed_loop_table(cl))]
     blocks += _figure_blocks(SECTION_FIGURES["closed_loop"], figures)
     blocks += [("h2", "Computation-time study"), ("table", _timing_table(timing))]

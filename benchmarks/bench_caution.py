@@ -1,0 +1,154 @@
+"""Stochastic MPC with and without caution (data-support variance inflation), inside and
+outside the training data.
+
+For each reference (``in``: the spec's, inside the training data; ``out``: the plant's
+steady state at ``--F-out``, outside the data's steady-state range), each stochastic MPC
+and caution off/on, runs ``--runs`` closed loops (N = 32, the default closed-loop
+settings, the same noise and influent realizations for every controller) and records
+band violations, realized cost (whole loop and band period t >= 30 d), step times and the data-support deficit of the visited
+states. The out-of-data reference is the ``[wwtp] x_ref`` / ``u_ref`` setting; the same
+loop is ``bayesmpc closed-loop --config FILE`` with, in FILE::
+
+    [wwtp]
+    x_ref = [1058.48, 133.690]   # printed by this script for --F-out
+    u_ref = [0.9]
+
+    [closed_loop]
+    caution = true
+
+Writes ``benchmarks/results/caution.json``. Run:
+
+    python benchmarks/bench_caution.py --run DIR   # DIR: data + trained models (all kinds)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bayesmpc.experiments.closed_loop import (
+    ClosedLoopSettings,
+    build_controller,
+    load_models,
+    run_episode,
+)
+from bayesmpc.experiments.evaluate import dataset_wwtp, plant_steady_state
+from bayesmpc.experiments.train import ensure_support
+from bayesmpc.io import write_json
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def stage_cost(wwtp, traj, mask: np.ndarray) -> float:
+    """Realized stage cost (spec weights) summed over the steps selected by ``mask``.
+
+    The same terms as ``closed_loop_cost`` (states after each step, input, input rate),
+    restricted to the band period so that the start-up does not dominate.
+    """
+    ex = traj.x[1:] - np.array(wwtp.x_ref)
+    eu = traj.u - np.array(wwtp.u_ref)
+    du = np.diff(np.vstack([np.array(wwtp.u_ref)[None, :], traj.u]), axis=0)
+    terms = ex**2 * np.array(wwtp.Q) + eu**2 * np.array(wwtp.R) + du**2 * np.array(wwtp.Rc)
+    return float(np.sum(terms[mask]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, required=True, help="trained run directory")
+    parser.add_argument("--runs", type=int, default=3, help="closed loops per case")
+    parser.add_argument("--days", type=float, default=50.0, help="closed-loop length, d")
+    parser.add_argument("--F-out", type=float, default=0.9, help="out-of-data reference F, L/d")
+    parser.add_argument(
+        "--controllers", default="smpc-gp,smpc-sparse-gp,smpc-bnn", help="comma-separated"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=RESULTS / "caution.json")
+    args = parser.parse_args()
+    wwtp_in = dataset_wwtp(args.run)
+    models = load_models(args.run)
+    for kind, bundle in models.items():
+        ensure_support(bundle, args.run / kind, args.run)
+    Sf = wwtp_in.influent.base
+    x_out = plant_steady_state(wwtp_in, args.F_out, Sf)
+    wwtp_out = dataclasses.replace(
+        wwtp_in, x_ref=tuple(float(v) for v in x_out), u_ref=(float(args.F_out),)
+    )
+    print(f"out-of-data reference: x_ref = {x_out.round(3).tolist()}, u_ref = {args.F_out}")
+    references = {"in": wwtp_in, "out": wwtp_out}
+    rows = []
+    for ref, wwtp in references.items():
+        for name in args.controllers.split(","):
+            for caution in (False, True):
+                cl = ClosedLoopSettings(days=args.days, caution=caution)
+                tic = time.perf_counter()
+                controller = build_controller(name, models, wwtp, cl)
+                build_s = time.perf_counter() - tic
+                per_run, step_ms, deficit, band_cost = [], [], [], []
+                kind = name.split("-", 1)[1] if "-" in name else None
+                for r in range(args.runs):
+                    traj, s = run_episode(controller, name, wwtp, cl, seed=args.seed, run=r)
+                    per_run.append(s)
+                    step_ms.append(traj.solve_time_s * 1e3)
+                    band = traj.t >= wwtp.funnel.start_time
+                    band_cost.append(stage_cost(wwtp, traj, band[1:]))
+                    if kind in models and models[kind].support is not None:
+                        deficit.append(models[kind].support.deficit(traj.x[band]))
+                ms = np.concatenate(step_ms)
+                viol = [s["violations"] for s in per_run]
+                n_band = [s["n_band_steps"] for s in per_run]
+                row = {
+                    "reference": ref,
+                    "x_ref": list(wwtp.x_ref),
+                    "u_ref": list(wwtp.u_ref),
+                    "controller": name,
+                    "caution": caution,
+                    "runs": args.runs,
+                    "build_s": build_s,
+                    "median_step_ms": float(np.median(ms)),
+                    "p90_step_ms": float(np.percentile(ms, 90)),
+                    "violations": viol,
+                    "violation_rate": float(np.sum(viol) / np.sum(n_band))
+                    if np.sum(n_band)
+                    else None,
+                    "max_violation": float(max(s["max_violation"] for s in per_run)),
+                    "cost": [s["cost"] for s in per_run],
+                    "mean_cost": float(np.mean([s["cost"] for s in per_run])),
+                    "band_cost": band_cost,
+                    "mean_band_cost": float(np.mean(band_cost)),
+                    "failures": int(sum(s["failures"] for s in per_run)),
+                    "mean_support_deficit_band": float(np.mean(np.concatenate(deficit)))
+                    if deficit and np.concatenate(deficit).size
+                    else None,
+                }
+                rows.append(row)
+                print(
+                    f"{ref:3s} {name:15s} caution={int(caution)} median {row['median_step_ms']:6.2f}"
+                    f" ms p90 {row['p90_step_ms']:6.2f} ms build {build_s:5.1f} s viol {viol} "
+                    f"rate {row['violation_rate']} cost {row['mean_cost']:.4g} "
+                    f"band cost {row['mean_band_cost']:.4g} "
+                    f"deficit {row['mean_support_deficit_band']}",
+                    flush=True,
+                )
+    write_json(
+        args.out,
+        {
+            "machine": platform.machine(),
+            "command": "python benchmarks/bench_caution.py --run DIR",
+            "days": args.days,
+            "runs": args.runs,
+            "seed": args.seed,
+            "F_out": args.F_out,
+            "horizon": ClosedLoopSettings().horizon,
+            "probability": ClosedLoopSettings().probability,
+            "rows": rows,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
