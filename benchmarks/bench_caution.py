@@ -16,7 +16,9 @@ loop is ``bayesmpc closed-loop --config FILE`` with, in FILE::
     [closed_loop]
     caution = true
 
-Writes ``benchmarks/results/caution.json``. Run:
+First, it times the per-step learned terms (the one mapped evaluation of mean, Jacobian
+and variance along the plan) with and without caution. Writes
+``benchmarks/results/caution.json``. Run:
 
     python benchmarks/bench_caution.py --run DIR   # DIR: data + trained models (all kinds)
 """
@@ -57,6 +59,45 @@ def stage_cost(wwtp, traj, mask: np.ndarray) -> float:
     return float(np.sum(terms[mask]))
 
 
+def learned_terms_cost(wwtp, models, horizon: int, calls: int = 200) -> list[dict]:
+    """Time of the per-step learned terms (one mapped call over the horizon), caution off/on.
+
+    This is what the caution adds to every MPC step with the linearized mean and
+    zero-order tightening: the wrapped variance is evaluated in the same mapped call.
+    """
+    from bayesmpc.experiments.closed_loop import hybrid_model
+
+    out = []
+    X = np.tile(np.array(wwtp.x_ref)[:, None], (1, horizon))
+    U = np.full((1, horizon), wwtp.u_ref[0])
+    for kind, bundle in models.items():
+        for jit in (False, True):
+            for caution in (False, True):
+                fn = hybrid_model(wwtp, bundle, caution).propagation().plan_terms(horizon, jit)
+                fn(X, U, 5500.0)
+                times = []
+                for _ in range(calls):
+                    tic = time.perf_counter()
+                    fn(X, U, 5500.0)
+                    times.append(time.perf_counter() - tic)
+                row = {
+                    "model": kind,
+                    "jit": jit,
+                    "caution": caution,
+                    "horizon": horizon,
+                    "median_ms": float(np.median(times) * 1e3),
+                    "p90_ms": float(np.percentile(times, 90) * 1e3),
+                    "support_centers": bundle.support.n_centers if caution else 0,
+                }
+                out.append(row)
+                print(
+                    f"learned terms {kind:10s} jit={int(jit)} caution={int(caution)} "
+                    f"median {row['median_ms']:.3f} ms p90 {row['p90_ms']:.3f} ms",
+                    flush=True,
+                )
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="trained run directory")
@@ -79,11 +120,13 @@ def main() -> None:
         wwtp_in, x_ref=tuple(float(v) for v in x_out), u_ref=(float(args.F_out),)
     )
     print(f"out-of-data reference: x_ref = {x_out.round(3).tolist()}, u_ref = {args.F_out}")
+    terms = learned_terms_cost(wwtp_in, models, ClosedLoopSettings().horizon)
     references = {"in": wwtp_in, "out": wwtp_out}
     rows = []
     for ref, wwtp in references.items():
         for name in args.controllers.split(","):
-            for caution in (False, True):
+            # only the stochastic MPCs use the variance, so only they have a caution case
+            for caution in (False, True) if name.startswith("smpc-") else (False,):
                 cl = ClosedLoopSettings(days=args.days, caution=caution)
                 tic = time.perf_counter()
                 controller = build_controller(name, models, wwtp, cl)
@@ -145,6 +188,7 @@ def main() -> None:
             "F_out": args.F_out,
             "horizon": ClosedLoopSettings().horizon,
             "probability": ClosedLoopSettings().probability,
+            "learned_terms": terms,
             "rows": rows,
         },
     )

@@ -31,8 +31,24 @@ TEST split of the data set and writes into ``run_dir``:
     the RMSE versus the plant over all samples t = 0, dt, ..., step_days (mg/L):
     ``{"setup": {...}, "systems": {system: {state: {"final", "final_error",
     "rmse"}}}}`` with systems "plant", "nominal" and "nominal+<kind>".
+``open_loop_steps.csv`` and ``metrics["open_loop_steps"]``
+    Multi-step predictive distributions (see :func:`step_band_study`): for every
+    ``step_targets`` F, the plant, the nominal model and, per model, the hybrid mean
+    and state standard deviations propagated exactly as the stochastic MPC does
+    (``HybridModel.mean_step`` and ``HybridModel.propagation().function()``), without
+    and with the data-support caution; coverage of the plant by the ``band_level``
+    band, and whether F lies outside the training data's steady-state F range.
+``metrics["leave_one_run_out"]`` and ``calibration_loro.csv``
+    Leave-one-run-out test metrics next to the random split (see
+    :func:`leave_one_run_out`), when ``leave_one_run_out`` is on.
 ``figures/``
-    ``calibration``, ``std_heatmaps`` and ``step_response``, each as PNG and SVG.
+    ``calibration``, ``std_heatmaps`` (each model's own training points: the exact
+    GP's subset; the sparse GP's inducing inputs; the edge of the data support),
+    ``std_heatmaps_zoom`` (around the steady states), ``step_response``,
+    ``step_bands_X``, ``step_bands_S`` and ``step_targets``, each as PNG and SVG.
+
+Models trained before the data support existed get it here, computed from the
+training split and written to ``run_dir/<kind>/support.{json,npz}``.
 
 The plant, nominal model and sampling interval are those recorded in the data
 set's ``dataset.json`` (the residuals the models learned are defined by them); the
@@ -498,8 +514,13 @@ def step_band_study(
     settings: EvaluationSettings,
     models: dict[str, IndependentOutputs],
     F_range: tuple[float, float],
+    horizon: int = 32,
 ) -> tuple[dict[str, Any], pd.DataFrame]:
     """Open-loop steps to every ``settings.step_targets``, with each hybrid model's band.
+
+    ``horizon`` (the closed-loop MPC horizon, steps) adds ``std_at_horizon`` (and
+    ``_caution``): the state standard deviation after that many steps, the one behind
+    the stochastic MPC's last back-off, ``Φ⁻¹(p) std``.
 
     Returns ``(metrics, table)``. ``metrics = {"setup": ..., "targets": {F: entry}}``
     where ``entry`` has ``F``, ``outside_data``, ``plant_steady_state``,
@@ -580,6 +601,7 @@ def step_band_study(
                     )
                     entry[s][f"mean_std{tag}"] = _finite_or_none(np.mean(std[1:, j]))
                     entry[s][f"final_std{tag}"] = _finite_or_none(std[-1, j])
+                    entry[s][f"std_at_horizon{tag}"] = _finite_or_none(std[min(horizon, n), j])
                 rows.append(
                     pd.DataFrame(
                         {
@@ -607,6 +629,7 @@ def step_band_study(
         "days": float(t[-1]),
         "n_steps": n,
         "band_level": level,
+        "horizon_steps": min(horizon, n),
         "steady_state_F_range": list(F_range),
         "steady_after_days": settings.steady_after,
         "units": {"states": UNITS["X"], "F": UNITS["F"], "time": "d"},
@@ -808,7 +831,8 @@ def evaluate_run(
         ensure_support(bundle, run_dir / kind, data_dir)
     step = step_response(wwtp, settings, bundles)
     F_range = steady_state_range(data_dir, settings.steady_after)
-    steps, steps_table = step_band_study(wwtp, settings, bundles, F_range)
+    horizon = getattr(getattr(config, "closed_loop", None), "horizon", 32)
+    steps, steps_table = step_band_study(wwtp, settings, bundles, F_range, horizon)
     loro = loro_curves = None
     if settings.leave_one_run_out:
         loro, loro_curves = leave_one_run_out(
