@@ -67,7 +67,17 @@ STAGE_OUTPUTS: dict[str, list[str]] = {
         "metrics.json",
         "calibration.csv",
         "open_loop.csv",
-        *(f"figures/{f}.png" for f in ("calibration", "std_heatmaps", "step_response")),
+        *(
+            f"figures/{f}.png"
+            for f in (
+                "calibration",
+                "std_heatmaps",
+                "std_heatmaps_zoom",
+                "step_response",
+                "step_bands_X",
+                "step_targets",
+            )
+        ),
     ],
     "closed-loop": ["closed_loop.json", "closed_loop", "figures/closed_loop.png"],
     "timing": ["timing.json", "figures/timing.png"],

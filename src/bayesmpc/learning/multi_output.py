@@ -13,6 +13,7 @@ import numpy as np
 from bayesmpc.io import ArtifactError, read_json, write_json
 from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.registry import regressor_class
+from bayesmpc.learning.support import DataSupport
 from bayesmpc.validation import as_finite_array
 
 MANIFEST_VERSION = 2
@@ -23,12 +24,17 @@ class IndependentOutputs:
 
     ``predict`` returns arrays of shape (n, n_outputs); ``to_casadi`` maps a (d,1)
     input to a (n_outputs,1) mean and a (n_outputs,1) latent variance.
+
+    ``support`` is an optional :class:`~bayesmpc.learning.support.DataSupport` of the
+    training inputs; it is saved as ``support.json`` + ``support.npz`` next to the
+    models and used by :meth:`to_casadi` only when asked (``caution=True``).
     """
 
     def __init__(
         self,
         models: Sequence[Regressor],
         output_names: Sequence[str],
+        support: DataSupport | None = None,
         feature_names: Sequence[str] | None = None,
         label_names: Sequence[str | None] | None = None,
     ) -> None:
@@ -52,7 +58,12 @@ class IndependentOutputs:
         self.label_names = tuple(label_names or (None,) * len(self.models))
         if len(self.label_names) != len(self.models):
             raise ValueError(f"{len(self.label_names)} label names for {len(self.models)} outputs")
-        self._casadi: dict[bool, ca.Function] = {}
+        if support is not None and (
+            support.n_features != self.n_features or support.n_outputs != len(self.models)
+        ):
+            raise ValueError("support must have the models' inputs and outputs")
+        self.support = support
+        self._casadi: dict[tuple[bool, bool], ca.Function] = {}
 
     @property
     def n_features(self) -> int:
@@ -81,19 +92,32 @@ class IndependentOutputs:
         preds = [m.predict(X, include_noise=include_noise) for m in self.models]
         return np.column_stack([p[0] for p in preds]), np.column_stack([p[1] for p in preds])
 
-    def to_casadi(self, include_noise: bool = False) -> ca.Function:
-        """CasADi function ``x -> (mean, var)``, both (n_outputs, 1)."""
-        if include_noise not in self._casadi:
+    def to_casadi(self, include_noise: bool = False, caution: bool = False) -> ca.Function:
+        """CasADi function ``x -> (mean, var)``, both (n_outputs, 1).
+
+        ``caution=True`` adds the data-support inflation ``c δ(x)`` of :attr:`support`
+        to the variance (``ValueError`` if there is none).
+        """
+        key = (bool(include_noise), bool(caution))
+        if key not in self._casadi:
+            if caution:
+                if self.support is None:
+                    raise ValueError(
+                        "caution needs the model's data support (support.json); "
+                        "run `bayesmpc train` or `bayesmpc evaluate` to write it"
+                    )
+                self._casadi[key] = self.support.wrap(self.to_casadi(include_noise))
+                return self._casadi[key]
             x = ca.SX.sym("x", self.n_features)
             outs = [m.to_casadi(include_noise)(x) for m in self.models]
-            self._casadi[include_noise] = ca.Function(
+            self._casadi[key] = ca.Function(
                 "mismatch",
                 [x],
                 [ca.vertcat(*[o[0] for o in outs]), ca.vertcat(*[o[1] for o in outs])],
                 ["x"],
                 ["mean", "var"],
             )
-        return self._casadi[include_noise]
+        return self._casadi[key]
 
     def save(self, directory: str | os.PathLike) -> None:
         """Write one artifact per output plus ``model.json`` (the manifest) into ``directory``.
@@ -126,6 +150,8 @@ class IndependentOutputs:
                     "sha256": sha256_file(directory / f"{file}.json"),
                 }
             )
+        if self.support is not None:
+            self.support.save(directory / "support")
         write_json(
             directory / "model.json",
             {
@@ -217,7 +243,10 @@ class IndependentOutputs:
             models.append(klass.load(directory / file, expect=expect))
             names.append(str(entry["name"]))
             labels.append(entry.get("label"))
+        support = None
+        if (directory / "support.json").is_file():
+            support = DataSupport.load(directory / "support")
         try:
-            return cls(models, names, feature_names=features, label_names=labels)
+            return cls(models, names, support, feature_names=features, label_names=labels)
         except ValueError as exc:
             raise ArtifactError(f"{path}: {exc}") from exc

@@ -229,7 +229,7 @@ def run_campaign(
         if n_steps and sum(int(r.get("failures", 0)) for r in results) >= n_steps:
             raise ComputationError(
                 f"every one of the {n_steps} MPC solves of controller {c!r} in {runs} runs "
-                f"failed; the runs are in {plan.runs_path}, no {SUMMARY_FILE} was written"
+                f"failed; the runs are in {plan.runs_path}, no {plan.summary_path.name} was written"
             )
     summary = {
         "kind": "campaign",
