@@ -32,6 +32,7 @@ class StepStats:
     iterations: int = 0
     solve_time_s: float = 0.0
     fallback: bool = False
+    solver_fallback: bool = False  # an RTI step re-solved by IPOPT
     slack_max: float = 0.0
     predicted_x: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     predicted_u: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
@@ -53,7 +54,10 @@ class MPC:
         Optional function of the stage times giving time-varying bounds on the
         soft states (e.g. a band that is known over the whole horizon).
     solver:
-        One of :data:`bayesmpc.control.solvers.SOLVERS`.
+        One of :data:`bayesmpc.control.solvers.SOLVERS`: ``"ipopt"``, or ``"rti"`` /
+        ``"rti-<qp>"`` (real-time iteration, IPOPT on its failed or poor steps).
+    solver_options:
+        Options of the RTI solvers (:data:`bayesmpc.control.solvers.RTI_OPTIONS`).
     max_iter, tol, hessian:
         IPOPT iteration limit, tolerance and Hessian (``"exact"`` or ``"limited-memory"``).
     jit:
@@ -82,6 +86,7 @@ class MPC:
         passes: int = 1,
         u_init: np.ndarray | None = None,
         sigma0: np.ndarray | None = None,
+        solver_options: dict[str, Any] | None = None,
     ) -> None:
         self.ocp = ocp
         self.dt = check_positive("dt", dt)
@@ -89,7 +94,16 @@ class MPC:
         self.jit = jit
         self.passes = check_int("passes", passes, minimum=1)
         nlp, self.layout = transcribe(ocp)
-        self._solver = build_solver(nlp, solver, max_iter=max_iter, tol=tol, hessian=hessian)
+        self._solver = build_solver(
+            nlp,
+            solver,
+            max_iter=max_iter,
+            tol=tol,
+            hessian=hessian,
+            layout=self.layout,
+            jit=jit,
+            options=solver_options,
+        )
         self.soft_bounds = soft_bounds
         self.set_reference(x_ref, u_ref)
         self._u_init = (
@@ -199,6 +213,7 @@ class MPC:
             status=str(st.get("return_status", "")),
             iterations=iterations,
             solve_time_s=elapsed,
+            solver_fallback=bool(st.get("fallback", False)),
         )
         if success:
             u = w[lay.u[0]] * ocp.u_scale

@@ -74,6 +74,11 @@ class ClosedLoopSettings(Settings):
         "zero-order",
         "chance-constraint tightening: zero-order (back-offs along the last plan) or full",
     )
+    solver: str = setting(
+        "ipopt",
+        "MPC solver: ipopt, or rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP "
+        "step per MPC step, IPOPT on its failed or poor steps)",
+    )
 
     def validate(self) -> None:
         check_positive("days", self.days)
@@ -87,6 +92,9 @@ class ClosedLoopSettings(Settings):
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
         check_int("passes", self.passes, minimum=1)
+        from bayesmpc.control.solvers import check_solver
+
+        check_solver(self.solver)
         if self.learned_mean not in ("exact", "linearized"):
             raise ValueError(
                 f"learned_mean must be 'exact' or 'linearized', got {self.learned_mean!r}"
@@ -166,6 +174,7 @@ def build_controller(
         hessian=cl.hessian,
         jit=cl.jit,
         passes=cl.passes,
+        solver=cl.solver,
     )
 
 

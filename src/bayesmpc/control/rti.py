@@ -1,0 +1,436 @@
+"""Real-time iteration (RTI): one (or a few) Gauss–Newton SQP steps per MPC step.
+
+:class:`RTISolver` is a drop-in for the CasADi ``nlpsol`` function that
+:class:`~bayesmpc.control.mpc.MPC` re-solves every step: it is built once from the NLP
+``{'x','p','f','g'}`` of :func:`~bayesmpc.control.ocp.transcribe` and called as
+``solver(x0=, p=, lbx=, ubx=, lbg=, ubg=, lam_x0=, lam_g0=)``; it returns ``x``,
+``lam_x``, ``lam_g`` and ``f`` and reports ``stats()``.
+
+Each SQP iteration solves, from the warm start ``w̄``, the quadratic program
+
+    min_Δ  ½ Δᵀ H Δ + ∇f(w̄)ᵀ Δ
+    s.t.   lbg − g(w̄) ≤ ∇g(w̄) Δ ≤ ubg − g(w̄),   lbx − w̄ ≤ Δ ≤ ubx − w̄
+
+with the Gauss–Newton Hessian ``H = ∇²f`` (no constraint curvature). The tracking cost
+of :class:`~bayesmpc.control.ocp.TrackingOCP` is quadratic, so ``H`` is constant and
+positive semi-definite: it is evaluated once, never convexified. The QP goes to a
+solver that CasADi ships (``ca.conic``): HPIPM (Riccati-based interior point on the
+stage-wise structure), or a general sparse/dense solver (qrqp, OSQP, DAQP, PIQP,
+qpOASES, ProxQP, HiGHS).
+
+HPIPM needs an OCP-structured QP: variables ``[x_0 u_0 x_1 u_1 … x_N]``, constraints
+``[gap_0 con_0 gap_1 con_1 … con_N]`` and a Hessian that is block diagonal by stage.
+:func:`stage_structure` derives that from the transcription's :class:`Layout`: slacks
+of stage k < N are controls of stage k; the terminal slack becomes a terminal state
+fed by an extra control of stage N−1; Hessian couplings between consecutive stages
+(the input-rate penalty ‖u_k − u_{k−1}‖²) are moved onto copies of the earlier stage's
+variables carried as states (``ū_k = u_{k−1}``). The QP is equivalent to the one above,
+and its multipliers of the original constraints are those of the NLP.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "piqp", "qpoases", "proxqp", "highs")
+"""QP plugins the real-time iteration can use (all shipped with CasADi)."""
+
+DEFAULT_QP_SOLVER = "hpipm"
+"""Chosen from benchmarks/bench_smpc.py (see docs/architecture.md, "Real-time iteration")."""
+
+_QUIET: dict[str, dict[str, Any]] = {
+    "hpipm": {"hpipm": {"mode": "balance", "iter_max": 50, "warm_start": 0}},
+    "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
+    "osqp": {
+        "osqp": {
+            "verbose": False,
+            "eps_abs": 1e-7,
+            "eps_rel": 1e-7,
+            "max_iter": 10000,
+            "polish": True,
+        },
+        "warm_start_primal": True,
+        "warm_start_dual": True,
+    },
+    "daqp": {},
+    "piqp": {"piqp": {"verbose": False}},
+    "qpoases": {"printLevel": "none", "sparse": False},
+    "proxqp": {"proxqp": {"eps_abs": 1e-8}},
+    "highs": {"highs": {"output_flag": False}},
+}
+
+
+@dataclass(frozen=True)
+class StageStructure:
+    """A stage-wise reordering of an OCP's QP, as HPIPM needs it.
+
+    The QP variables are ``v = [w; extra]`` permuted by ``var_order``; ``extra`` are
+    copies of entries ``copy_of`` of ``w`` (the terminal slacks and the earlier
+    stage's variables of cross-stage Hessian couplings), tied by the equality rows
+    ``w[copy_of] − extra = 0`` appended after the NLP's constraints. ``con_order``
+    permutes ``[g; those rows]``. ``nx, nu, ng`` are HPIPM's per-stage dimensions.
+    """
+
+    var_order: np.ndarray
+    con_order: np.ndarray
+    copy_of: np.ndarray
+    coupling: dict[int, int]  # w index (earlier stage) -> extra index of its copy
+    N: int
+    nx: list[int]
+    nu: list[int]
+    ng: list[int]
+
+
+def _stage_blocks(layout) -> tuple[np.ndarray, np.ndarray]:
+    """Stage and role (0 = state, 1 = control) of every NLP variable."""
+    N = layout.u.shape[0]
+    stage = np.full(layout.n_w, -1)
+    role = np.full(layout.n_w, -1)
+    for k in range(N + 1):
+        for idx in (layout.x[k], layout.sigma[k]):
+            stage[idx], role[idx] = k, 0
+        if k < N:
+            stage[layout.u[k]], role[layout.u[k]] = k, 1
+            stage[layout.s[k]], role[layout.s[k]] = k, 1
+        else:
+            stage[layout.s[k]], role[layout.s[k]] = k, 0
+    if np.any(stage < 0):
+        raise ValueError("the layout does not assign every NLP variable to a stage")
+    return stage, role
+
+
+def stage_structure(layout, hessian_sparsity: ca.Sparsity) -> StageStructure:
+    """HPIPM's stage-wise ordering of the QP of a transcribed OCP (see the module doc)."""
+    N = layout.u.shape[0]
+    n_w, n_g = layout.n_w, layout.n_g
+    stage, role = _stage_blocks(layout)
+    ns = layout.s.shape[1]
+    # Hessian couplings across stages: i in stage k, j in stage k - 1
+    rows, cols = hessian_sparsity.get_triplet()
+    coupled = set()
+    for i, j in zip(rows, cols, strict=True):
+        si, sj = stage[i], stage[j]
+        if si == sj:
+            continue
+        if abs(si - sj) != 1:
+            raise ValueError(
+                f"the Hessian couples stages {sj} and {si}: HPIPM needs consecutive stages"
+            )
+        coupled.add(j if sj < si else i)
+    coupled_sorted = sorted(coupled, key=lambda j: (stage[j], j))
+    # extras: terminal-slack copies (controls of stage N-1), coupling copies (states)
+    copy_of = [int(i) for i in layout.s[N]] + coupled_sorted
+    n_extra = len(copy_of)
+    coupling = {j: ns + m for m, j in enumerate(coupled_sorted)}
+    # the terminal slack is the state; its copy the control that feeds it
+    term_copy = {int(i): m for m, i in enumerate(layout.s[N])}
+    var_order, con_order = [], []
+    nx, nu, ng = [], [], []
+    n_rows_extra = n_g + np.arange(n_extra)
+    for k in range(N + 1):
+        states = [i for i in range(n_w) if stage[i] == k and role[i] == 0]
+        states += [n_w + coupling[j] for j in coupled_sorted if stage[j] == k - 1]
+        controls = [i for i in range(n_w) if stage[i] == k and role[i] == 1]
+        if k == N - 1:
+            controls += [n_w + m for m in term_copy.values()]
+        var_order += states + controls
+        nx.append(len(states))
+        nu.append(len(controls))  # HPIPM's interface wants N + 1 entries, the last 0
+        if k < N:
+            gap = list(layout.g_dyn[k])
+            if k == N - 1:
+                gap += [int(n_rows_extra[m]) for m in term_copy.values()]
+            gap += [int(n_rows_extra[coupling[j]]) for j in coupled_sorted if stage[j] == k]
+            con_order += gap
+        con = [*layout.g_soft_lo[k], *layout.g_soft_hi[k]]
+        con_order += [int(r) for r in con]
+        ng.append(len(con))
+    # a terminal-slack row reads w[s_N] - extra = 0: the state is w[s_N] (stage N),
+    # the control is the extra (stage N-1). Rows for copies read w[j] - extra = 0 with
+    # w[j] in stage k and the extra a state of stage k + 1.
+    return StageStructure(
+        var_order=np.array(var_order, dtype=int),
+        con_order=np.array(con_order, dtype=int),
+        copy_of=np.array(copy_of, dtype=int),
+        coupling=coupling,
+        N=N,
+        nx=nx,
+        nu=nu,
+        ng=ng,
+    )
+
+
+class RTISolver:
+    """Gauss–Newton SQP, one (or a few) iterations per call (see the module doc).
+
+    Parameters
+    ----------
+    nlp:
+        ``{'x', 'p', 'f', 'g'}`` in SX (from :func:`~bayesmpc.control.ocp.transcribe`).
+    layout:
+        The transcription's layout; needed by HPIPM (stage structure), optional otherwise.
+    qp_solver:
+        One of :data:`QP_SOLVERS`.
+    iterations:
+        SQP iterations always done per call (1 = real-time iteration).
+    max_iterations:
+        More iterations, up to this many, are done while the constraint violation of
+        the iterate (max over ``g`` and ``x`` bounds, in the NLP's scaled units)
+        exceeds ``tol`` (strongly nonlinear transients); ``= iterations`` for a fixed
+        count.
+    tol:
+        Constraint violation below which no further iteration is done.
+    max_violation:
+        A step whose final constraint violation exceeds this is reported as
+        unsuccessful (the caller falls back).
+    qp_options:
+        Extra options of the QP plugin (merged into bayesmpc's quiet defaults).
+    jit:
+        Compile the QP-data and evaluation functions with the C compiler.
+    """
+
+    def __init__(
+        self,
+        nlp: dict,
+        layout=None,
+        *,
+        qp_solver: str = DEFAULT_QP_SOLVER,
+        iterations: int = 1,
+        max_iterations: int = 3,
+        tol: float = 1e-3,
+        max_violation: float = 1e-2,
+        qp_options: dict[str, Any] | None = None,
+        jit: bool = False,
+        name: str = "rti",
+    ) -> None:
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(
+                f"unknown QP solver {qp_solver!r}; expected one of {', '.join(QP_SOLVERS)}"
+            )
+        for label, value in (("iterations", iterations), ("max_iterations", max_iterations)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{label} must be an integer >= 1, got {value!r}")
+        max_iterations = max(max_iterations, iterations)
+        for label, value in (("tol", tol), ("max_violation", max_violation)):
+            if not (isinstance(value, (int, float)) and value > 0):
+                raise ValueError(f"{label} must be > 0, got {value!r}")
+        if qp_solver == "hpipm" and layout is None:
+            raise ValueError("the hpipm QP solver needs the OCP layout (stage structure)")
+        w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+        if not isinstance(w, ca.SX):
+            raise TypeError("RTISolver needs an SX NLP (as built by transcribe)")
+        self.qp_solver, self.iterations = qp_solver, iterations
+        self.max_iterations = max_iterations
+        self.tol, self.max_violation = float(tol), float(max_violation)
+        self.n_w, self.n_g, self.n_p = w.numel(), g.numel(), p.numel()
+        from bayesmpc.control.compile import maybe_jit
+
+        H = ca.hessian(f, w)[0]  # Gauss–Newton: objective only
+        self.hessian_constant = not (ca.depends_on(H, w) or ca.depends_on(H, p))
+        structured = qp_solver == "hpipm"
+        if structured:
+            st = stage_structure(layout, H.sparsity())
+            copy_of, var_order, con_order = st.copy_of, st.var_order, st.con_order
+            coupling = st.coupling
+            n_term = layout.s.shape[1]
+        else:
+            n_term = 0
+            st = None
+            copy_of = np.zeros(0, dtype=int)
+            var_order, con_order = np.arange(self.n_w), np.arange(self.n_g)
+            coupling = {}
+        n_e = copy_of.size
+        n_v = self.n_w + n_e
+        # v = [w; extra][var_order]; pos[i] = position of [w; extra]_i in v
+        pos = np.empty(n_v, dtype=int)
+        pos[var_order] = np.arange(n_v)
+        self._pos_w = pos[: self.n_w]
+        self._con_order = con_order
+        self._src = np.concatenate([np.arange(self.n_w), copy_of])[var_order]
+        self._is_copy = var_order >= self.n_w
+        # rows of the extras: w[copy_of] - extra = 0
+        self._g_pos = np.empty(self.n_g + n_e, dtype=int)
+        self._g_pos[con_order] = np.arange(self.n_g + n_e)
+        self._g_pos_g = self._g_pos[: self.n_g]
+
+        # the QP in v-space, as SX functions of (v̄, p)
+        V = ca.SX.sym("v", n_v)
+        wv = V[self._pos_w.tolist()]
+        gv = ca.substitute(g, w, wv)
+        extra_v = V[pos[self.n_w :].tolist()] if n_e else ca.SX(0, 1)
+        # w[j] - copy for coupling copies (the copy is the next stage's state), and
+        # copy - w[s_N] for the terminal slack (w[s_N] is the next stage's state)
+        sign = ca.DM(np.where(np.arange(n_e) < n_term, -1.0, 1.0))
+        rows_extra = sign * (wv[copy_of.tolist()] - extra_v) if n_e else ca.SX(0, 1)
+        g_all = ca.vertcat(gv, rows_extra)[con_order.tolist()]
+        grad_w = ca.gradient(f, w)
+        grad_v = ca.SX.zeros(n_v)
+        grad_v[self._pos_w.tolist()] = ca.substitute(grad_w, w, wv)
+        # Hessian in v-space: couplings moved onto the copies of the earlier stage
+        Hv = ca.SX(n_v, n_v)
+        Hs = ca.substitute(H, w, wv)
+        r_idx, c_idx = H.sparsity().get_triplet()
+        stage = _stage_blocks(layout)[0] if structured else None
+        for nz, (i, j) in enumerate(zip(r_idx, c_idx, strict=True)):
+            a, b = int(i), int(j)
+            if stage is not None and stage[a] != stage[b]:
+                if stage[a] < stage[b]:
+                    a = self.n_w + coupling[a]
+                else:
+                    b = self.n_w + coupling[b]
+            Hv[int(pos[a]), int(pos[b])] = Hs.nz[nz]
+        J = ca.jacobian(g_all, V)
+        self._qp_sp = {"h": Hv.sparsity(), "a": J.sparsity()}
+        opts = {"print_time": False, "error_on_fail": False}
+        quiet = _QUIET.get(qp_solver, {})
+        opts.update({k: (dict(v) if isinstance(v, dict) else v) for k, v in quiet.items()})
+        for k, v in (qp_options or {}).items():
+            if isinstance(v, dict) and isinstance(opts.get(k), dict):
+                opts[k] = {**opts[k], **v}
+            else:
+                opts[k] = v
+        if structured:
+            opts.update({"N": st.N, "nx": st.nx, "nu": st.nu, "ng": st.ng})
+        self.structure = st
+        try:
+            self._qp = ca.conic(f"{name}_qp", qp_solver, self._qp_sp, opts)
+        except RuntimeError as exc:
+            raise ValueError(f"QP solver {qp_solver!r} rejected the problem: {exc}") from exc
+        P = ca.SX.sym("p", self.n_p)
+        fv = ca.substitute(f, w, wv)
+        Vp = ca.substitute([g_all, J, grad_v, fv], [p], [P])
+        self._qp_data = maybe_jit(ca.Function(f"{name}_qp_data", [V, P], Vp).expand(), jit)
+        Hp = ca.substitute(Hv, p, P)
+        if self.hessian_constant:
+            H0 = ca.DM(ca.Function("H", [V, P], [Hp])(0, 0))
+            # the QP's objective is scaled to a unit Hessian, so that the QP solvers'
+            # absolute tolerances mean the same whatever the cost's units
+            hmax = float(np.max(np.abs(H0.nonzeros()), initial=0.0))
+            self.objective_scale = 1.0 / hmax if hmax > 0 else 1.0
+            self._H = H0 * self.objective_scale
+            self._H_fn = None
+        else:
+            self.objective_scale = 1.0
+            self._H = None
+            self._H_fn = maybe_jit(ca.Function(f"{name}_hess", [V, P], [Hp]).expand(), jit)
+        self._stats: dict[str, Any] = {}
+        self._lam_a_zero = np.zeros(self.n_g + n_e)
+        self._lam_v_zero = np.zeros(n_v)
+
+    # -- solving ----------------------------------------------------------------------
+    def __call__(
+        self,
+        x0: Any = None,
+        p: Any = None,
+        lbx: Any = None,
+        ubx: Any = None,
+        lbg: Any = None,
+        ubg: Any = None,
+        lam_x0: Any = None,
+        lam_g0: Any = None,
+    ) -> dict[str, ca.DM]:
+        tic = time.perf_counter()
+        n_w, n_g = self.n_w, self.n_g
+        w = np.zeros(n_w) if x0 is None else np.asarray(x0, float).ravel().copy()
+        pv = np.zeros(self.n_p) if p is None else np.asarray(p, float).ravel()
+        lbx = (
+            np.full(n_w, -np.inf)
+            if lbx is None
+            else np.broadcast_to(np.asarray(lbx, float).ravel(), (n_w,))
+        )
+        ubx = (
+            np.full(n_w, np.inf)
+            if ubx is None
+            else np.broadcast_to(np.asarray(ubx, float).ravel(), (n_w,))
+        )
+        lbg = (
+            np.full(n_g, -np.inf)
+            if lbg is None
+            else np.broadcast_to(np.asarray(lbg, float).ravel(), (n_g,))
+        )
+        ubg = (
+            np.full(n_g, np.inf)
+            if ubg is None
+            else np.broadcast_to(np.asarray(ubg, float).ravel(), (n_g,))
+        )
+        src, copy = self._src, self._is_copy
+        lbx_v, ubx_v = lbx[src], ubx[src]
+        lbx_v[copy], ubx_v[copy] = -np.inf, np.inf
+        n_a = self._lam_a_zero.size
+        lbg_a = np.zeros(n_a)
+        ubg_a = np.zeros(n_a)
+        lbg_a[self._g_pos_g], ubg_a[self._g_pos_g] = lbg, ubg
+        lam_a = self._lam_a_zero.copy()
+        if lam_g0 is not None:
+            lam_a[self._g_pos_g] = np.asarray(lam_g0, float).ravel() * self.objective_scale
+        lam_v = self._lam_v_zero.copy()
+        if lam_x0 is not None:
+            lam_v[self._pos_w] = np.asarray(lam_x0, float).ravel() * self.objective_scale
+        success, status, qp_iter, n_iter = True, "", 0, 0
+        v = w[src]
+        g_all, J, grad, f = self._qp_data(v, pv)
+        viol = np.inf
+        while True:
+            g_num = np.asarray(g_all).ravel()
+            lba, uba = lbg_a - g_num, ubg_a - g_num
+            lbd, ubd = lbx_v - v, ubx_v - v
+            if n_iter >= self.iterations:
+                with np.errstate(invalid="ignore"):
+                    viol = max(
+                        float(np.max(np.maximum(lba, -uba), initial=0.0)),
+                        float(np.max(np.maximum(lbd, -ubd), initial=0.0)),
+                    )
+                if viol <= self.tol or n_iter >= self.max_iterations:
+                    break
+            H = self._H if self._H is not None else self._H_fn(v, pv)
+            sol = self._qp(
+                h=H,
+                g=grad * self.objective_scale,
+                a=J,
+                lba=lba,
+                uba=uba,
+                lbx=lbd,
+                ubx=ubd,
+                lam_x0=lam_v,
+                lam_a0=lam_a,
+            )
+            n_iter += 1
+            qst = self._qp.stats()
+            status = str(qst.get("return_status", ""))
+            qp_iter += int(qst.get("iter_count", 0) or 0)
+            dv = np.asarray(sol["x"]).ravel()
+            lam_v = np.asarray(sol["lam_x"]).ravel()
+            lam_a = np.asarray(sol["lam_a"]).ravel()
+            if not (bool(qst.get("success", False)) and np.all(np.isfinite(dv))):
+                success = False
+                break
+            v = v + dv
+            g_all, J, grad, f = self._qp_data(v, pv)
+        w = v[self._pos_w]
+        finite = bool(np.all(np.isfinite(v)) and np.isfinite(float(f)))
+        ok = success and finite and viol <= self.max_violation
+        if success and not ok:
+            status = "non-finite iterate" if not finite else f"constraint violation {viol:.3g}"
+        self._stats = {
+            "success": ok,
+            "iter_count": n_iter,
+            "qp_iter_count": qp_iter,
+            "return_status": status,
+            "constraint_violation": viol,
+            "t_wall_total": time.perf_counter() - tic,
+        }
+        return {
+            "x": ca.DM(w),
+            "f": ca.DM(float(f)),
+            "lam_x": ca.DM(lam_v[self._pos_w] / self.objective_scale),
+            "lam_g": ca.DM(lam_a[self._g_pos_g] / self.objective_scale),
+        }
+
+    def stats(self) -> dict[str, Any]:
+        """What happened in the last call: success, iter_count, return_status, …"""
+        return dict(self._stats)
