@@ -44,7 +44,19 @@ DEFAULT_QP_SOLVER = "hpipm"
 """Chosen from benchmarks/bench_smpc.py (see docs/architecture.md, "Real-time iteration")."""
 
 _QUIET: dict[str, dict[str, Any]] = {
-    "hpipm": {"hpipm": {"mode": "balance", "iter_max": 50, "warm_start": 0}},
+    # HPIPM's CasADi interface turns infinite bounds into finite ones (``inf``); 1e8
+    # stalls its interior point, 1e3 is no restriction in the NLP's scaled units
+    "hpipm": {
+        "inf": 1e3,
+        "hpipm": {
+            "mode": "robust",
+            "iter_max": 50,
+            "res_g_max": 1e-8,
+            "res_b_max": 1e-8,
+            "res_d_max": 1e-8,
+            "res_m_max": 1e-8,
+        },
+    },
     "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
     "osqp": {
         "osqp": {
