@@ -237,3 +237,27 @@ def test_linearized_mean_tracks_exact_for_nonlinear_mismatch():
         xe = np.array(step(xe, exact.make_step(xe, np.zeros(1)), 0.0)).ravel()
         xl = np.array(step(xl, lin.make_step(xl, np.zeros(1)), 0.0)).ravel()
     np.testing.assert_allclose(xl, xe, atol=2e-3)
+
+
+def test_rollout_function_equals_the_matrix_recursion():
+    """The compiled covariance rollout of the zero-order tightening, against NumPy."""
+    rng = np.random.default_rng(0)
+    hm = HybridModel(
+        nominal=linear_model(np.eye(2), np.ones((2, 1))),
+        mismatch=constant_mismatch(np.zeros(2), np.ones(2)),
+        B=np.array([[1.0, 0.2], [0.0, 1.0]]),
+        sigma_w=np.array([0.1, 0.3]),
+        feature_map=state_features(2, 1),
+    )
+    prop = hm.propagation()
+    N = 7
+    A = rng.normal(size=(4, N))
+    var = rng.uniform(0.0, 1.0, size=(2, N))
+    S = np.array([[0.5, 0.1], [0.1, 0.2]])
+    expected = [[S[0, 0], S[1, 0], S[1, 1]]]
+    for k in range(N):
+        Ak = A[:, k].reshape(2, 2, order="F")
+        S = Ak @ S @ Ak.T + (hm.B * (var[:, k] + hm.sigma_w)) @ hm.B.T
+        expected.append([S[0, 0], S[1, 0], S[1, 1]])
+    got = prop.rollout_from_terms(A, var, np.array([0.5, 0.1, 0.2]))
+    np.testing.assert_allclose(got, np.array(expected), rtol=1e-12)

@@ -157,19 +157,34 @@ class CovariancePropagation:
         object.__setattr__(self, key, fn)
         return fn
 
+    def rollout_function(self, horizon: int) -> ca.Function:
+        """``(A (nx·nx, N), var_d (nd, N), vech Σ_0) -> vech Σ_0..N (n_vech, N+1)``, built once.
+
+        The covariance recursion along a plan from its per-stage terms, as one expanded
+        SX function (no per-stage Python loop at run time).
+        """
+        key = f"_rollout_{horizon}"
+        cached = self.__dict__.get(key)
+        if cached is not None:
+            return cached
+        n, nd, N = self.nx, self.B.shape[1], horizon
+        A = ca.SX.sym("A", n * n, N)
+        var = ca.SX.sym("var_d", nd, N)
+        s0 = ca.SX.sym("sigma0", self.n_vech)
+        B = ca.DM(self.B)
+        S = sym_from_vech(s0, n)
+        out = [s0]
+        for k in range(N):
+            Ak = ca.reshape(A[:, k], n, n)
+            S = Ak @ S @ Ak.T + B @ ca.diag(var[:, k] + ca.DM(self.sigma_w)) @ B.T
+            out.append(vech(S))
+        fn = ca.Function("sigma_rollout", [A, var, s0], [ca.horzcat(*out)]).expand()
+        object.__setattr__(self, key, fn)
+        return fn
+
     def rollout_from_terms(
         self, A: np.ndarray, var_d: np.ndarray, sigma0_vech: np.ndarray
     ) -> np.ndarray:
         """Σ_0..N (N+1, n_vech) from per-stage ``A`` (nx·nx, N) and ``var_d`` (nd, N)."""
-        n = self.nx
-        idx = vech_indices(n)
-        S = np.zeros((n, n))
-        for k, (i, j) in enumerate(idx):
-            S[i, j] = S[j, i] = sigma0_vech[k]
-        out = [np.array([S[i, j] for i, j in idx])]
-        B = self.B
-        for k in range(A.shape[1]):
-            Ak = A[:, k].reshape(n, n, order="F")
-            S = Ak @ S @ Ak.T + (B * (var_d[:, k] + self.sigma_w)) @ B.T
-            out.append(np.array([S[i, j] for i, j in idx]))
-        return np.array(out)
+        fn = self.rollout_function(A.shape[1])
+        return np.asarray(fn(A, var_d, sigma0_vech)).T

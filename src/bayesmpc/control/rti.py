@@ -314,9 +314,6 @@ class RTISolver:
         except RuntimeError as exc:
             raise ValueError(f"QP solver {qp_solver!r} rejected the problem: {exc}") from exc
         P = ca.SX.sym("p", self.n_p)
-        fv = ca.substitute(f, w, wv)
-        Vp = ca.substitute([g_all, J, grad_v, fv], [p], [P])
-        self._qp_data = maybe_jit(ca.Function(f"{name}_qp_data", [V, P], Vp).expand(), jit)
         Hp = ca.substitute(Hv, p, P)
         if self.hessian_constant:
             H0 = ca.DM(ca.Function("H", [V, P], [Hp])(0, 0))
@@ -325,11 +322,24 @@ class RTISolver:
             hmax = float(np.max(np.abs(H0.nonzeros()), initial=0.0))
             self.objective_scale = 1.0 / hmax if hmax > 0 else 1.0
             self._H = H0 * self.objective_scale
-            self._H_fn = None
         else:
             self.objective_scale = 1.0
             self._H = None
-            self._H_fn = maybe_jit(ca.Function(f"{name}_hess", [V, P], [Hp]).expand(), jit)
+        # one call gives the QP at v̄ (bounds shifted by v̄, scaled gradient, Jacobian),
+        # the objective and the constraint violation of v̄ itself
+        fv = ca.substitute(f, w, wv)
+        g_p, J_p, grad_p, f_p = ca.substitute([g_all, J, grad_v, fv], [p], [P])
+        n_a = self.n_g + n_e
+        LBA, UBA = ca.SX.sym("lbg", n_a), ca.SX.sym("ubg", n_a)
+        LBV, UBV = ca.SX.sym("lbx", n_v), ca.SX.sym("ubx", n_v)
+        lba, uba, lbd, ubd = LBA - g_p, UBA - g_p, LBV - V, UBV - V
+        viol = ca.mmax(ca.vertcat(ca.fmax(lba, -uba), ca.fmax(lbd, -ubd), 0))
+        outs = [lba, uba, lbd, ubd, grad_p * self.objective_scale, J_p, viol, f_p]
+        if self._H is None:
+            outs.append(Hp)
+        self._qp_data = maybe_jit(
+            ca.Function(f"{name}_qp_data", [V, P, LBA, UBA, LBV, UBV], outs).expand(), jit
+        )
         self._stats: dict[str, Any] = {}
         self._lam_a_zero = np.zeros(self.n_g + n_e)
         self._lam_v_zero = np.zeros(n_v)
@@ -384,30 +394,23 @@ class RTISolver:
         if lam_x0 is not None:
             lam_v[self._pos_w] = np.asarray(lam_x0, float).ravel() * self.objective_scale
         success, status, qp_iter, n_iter = True, "", 0, 0
-        v = w[src]
-        g_all, J, grad, f = self._qp_data(v, pv)
+        v = ca.DM(w[src])
+        lam_v, lam_a = ca.DM(lam_v), ca.DM(lam_a)
+        data = self._qp_data(v, pv, lbg_a, ubg_a, lbx_v, ubx_v)
         viol = np.inf
         while True:
-            g_num = np.asarray(g_all).ravel()
-            lba, uba = lbg_a - g_num, ubg_a - g_num
-            lbd, ubd = lbx_v - v, ubx_v - v
             if n_iter >= self.iterations:
-                with np.errstate(invalid="ignore"):
-                    viol = max(
-                        float(np.max(np.maximum(lba, -uba), initial=0.0)),
-                        float(np.max(np.maximum(lbd, -ubd), initial=0.0)),
-                    )
+                viol = float(data[6])
                 if viol <= self.tol or n_iter >= self.max_iterations:
                     break
-            H = self._H if self._H is not None else self._H_fn(v, pv)
             sol = self._qp(
-                h=H,
-                g=grad * self.objective_scale,
-                a=J,
-                lba=lba,
-                uba=uba,
-                lbx=lbd,
-                ubx=ubd,
+                h=self._H if self._H is not None else data[8],
+                g=data[4],
+                a=data[5],
+                lba=data[0],
+                uba=data[1],
+                lbx=data[2],
+                ubx=data[3],
                 lam_x0=lam_v,
                 lam_a0=lam_a,
             )
@@ -415,16 +418,17 @@ class RTISolver:
             qst = self._qp.stats()
             status = str(qst.get("return_status", ""))
             qp_iter += int(qst.get("iter_count", 0) or 0)
-            dv = np.asarray(sol["x"]).ravel()
-            lam_v = np.asarray(sol["lam_x"]).ravel()
-            lam_a = np.asarray(sol["lam_a"]).ravel()
-            if not (bool(qst.get("success", False)) and np.all(np.isfinite(dv))):
+            lam_v, lam_a = sol["lam_x"], sol["lam_a"]
+            if not bool(qst.get("success", False)):
                 success = False
                 break
-            v = v + dv
-            g_all, J, grad, f = self._qp_data(v, pv)
+            v = v + sol["x"]
+            data = self._qp_data(v, pv, lbg_a, ubg_a, lbx_v, ubx_v)
+        f = float(data[7])
+        v = np.asarray(v).ravel()
+        lam_v, lam_a = np.asarray(lam_v).ravel(), np.asarray(lam_a).ravel()
         w = v[self._pos_w]
-        finite = bool(np.all(np.isfinite(v)) and np.isfinite(float(f)))
+        finite = bool(np.all(np.isfinite(v)) and np.isfinite(f) and np.isfinite(viol))
         ok = success and finite and viol <= self.max_violation
         if success and not ok:
             status = "non-finite iterate" if not finite else f"constraint violation {viol:.3g}"
@@ -438,7 +442,7 @@ class RTISolver:
         }
         return {
             "x": ca.DM(w),
-            "f": ca.DM(float(f)),
+            "f": ca.DM(f),
             "lam_x": ca.DM(lam_v[self._pos_w] / self.objective_scale),
             "lam_g": ca.DM(lam_a[self._g_pos_g] / self.objective_scale),
         }

@@ -1,0 +1,57 @@
+"""The on-disk cache of compiled CasADi functions."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from bayesmpc.control import compile as jit
+
+pytestmark = pytest.mark.skipif(not jit.compiler_available(), reason="no C compiler")
+
+
+def _fn(scale: float) -> ca.Function:
+    x = ca.SX.sym("x", 3)
+    return ca.Function("cached_fn", [x], [scale * ca.sin(x), ca.sumsqr(x)], ["x"], ["y", "n"])
+
+
+def test_second_build_reuses_the_compiled_library(tmp_path, monkeypatch):
+    monkeypatch.setenv(jit.CACHE_ENV, str(tmp_path))
+    calls = []
+    run = jit.subprocess.run
+
+    def counting_run(*args, **kwargs):
+        calls.append(args)
+        return run(*args, **kwargs)
+
+    monkeypatch.setattr(jit.subprocess, "run", counting_run)
+    f = jit.maybe_jit(_fn(2.0), True)
+    assert len(calls) == 1
+    libs = list(tmp_path.glob("cached_fn_*.so"))
+    assert len(libs) == 1
+    mtime = libs[0].stat().st_mtime_ns
+    g = jit.maybe_jit(_fn(2.0), True)  # same content: loaded, not compiled
+    assert len(calls) == 1
+    assert libs[0].stat().st_mtime_ns == mtime
+    x = np.array([0.1, -0.4, 2.0])
+    for h in (f, g):
+        y, n = h(x)
+        np.testing.assert_allclose(np.array(y).ravel(), 2.0 * np.sin(x), rtol=1e-14)
+        assert float(n) == pytest.approx(np.sum(x**2))
+    assert f.name_in() == ["x"] and f.name_out() == ["y", "n"]
+    jit.maybe_jit(_fn(3.0), True)  # other content: a new library
+    assert len(calls) == 2
+    assert len(list(tmp_path.glob("cached_fn_*.so"))) == 2
+    assert not list(tmp_path.glob(".build_*"))  # no leftovers
+
+
+def test_cache_folder_follows_the_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv(jit.CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert jit.cache_directory() == tmp_path / "bayesmpc" / "jit"
+    monkeypatch.setenv(jit.CACHE_ENV, str(tmp_path / "mine"))
+    assert jit.cache_directory() == tmp_path / "mine"
+
+
+def test_disabled_jit_returns_the_function_itself():
+    f = _fn(1.0)
+    assert jit.maybe_jit(f, False) is f
