@@ -250,3 +250,15 @@ def test_closed_loop_settings_validate_the_solver():
     assert ClosedLoopSettings(solver="rti-osqp").solver == "rti-osqp"
     with pytest.raises(ValueError, match="unknown solver 'fast'"):
         ClosedLoopSettings(solver="fast")
+
+
+@pytest.mark.parametrize("qp", ("hpipm", "osqp"))
+def test_an_unsolved_qp_is_reported_as_a_failure(qp):
+    """The KKT test catches a QP stopped early, whatever the plugin says."""
+    _, nlp, lay, args = _problem(nonlinear=False)
+    opts = {"hpipm": {"hpipm": {"iter_max": 1}}, "osqp": {"osqp": {"max_iter": 2, "polish": False}}}
+    rti = RTISolver(nlp, lay, qp_solver=qp, qp_options=opts[qp])
+    rti(**args)
+    st = rti.stats()
+    assert not st["success"]
+    assert "QP not solved" in st["return_status"]

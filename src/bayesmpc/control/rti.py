@@ -4,7 +4,8 @@
 :class:`~bayesmpc.control.mpc.MPC` re-solves every step: it is built once from the NLP
 ``{'x','p','f','g'}`` of :func:`~bayesmpc.control.ocp.transcribe` and called as
 ``solver(x0=, p=, lbx=, ubx=, lbg=, ubg=, lam_x0=, lam_g0=)``; it returns ``x``,
-``lam_x``, ``lam_g`` and ``f`` and reports ``stats()``.
+``lam_x``, ``lam_g`` (NumPy vectors: a DM costs ~50 µs to build at this size, more
+than the QP's linear algebra) and ``f`` and reports ``stats()``.
 
 Each SQP iteration solves, from the warm start ``w̄``, the quadratic program
 
@@ -200,6 +201,11 @@ class RTISolver:
     max_violation:
         A step whose final constraint violation exceeds this is reported as
         unsuccessful (the caller falls back).
+    qp_tol:
+        A QP solution counts as solved if its own KKT residual (stationarity relative
+        to the gradient, primal infeasibility, complementarity, on the QP scaled to a
+        unit Hessian) is below this; checked in the same compiled call, for every QP
+        plugin alike (their status flags are not reachable from a compiled call).
     qp_options:
         Extra options of the QP plugin (merged into bayesmpc's quiet defaults).
     jit:
@@ -216,6 +222,7 @@ class RTISolver:
         max_iterations: int = 3,
         tol: float = 1e-3,
         max_violation: float = 1e-2,
+        qp_tol: float = 1e-6,
         qp_options: dict[str, Any] | None = None,
         jit: bool = False,
         name: str = "rti",
@@ -228,7 +235,7 @@ class RTISolver:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{label} must be an integer >= 1, got {value!r}")
         max_iterations = max(max_iterations, iterations)
-        for label, value in (("tol", tol), ("max_violation", max_violation)):
+        for label, value in (("tol", tol), ("max_violation", max_violation), ("qp_tol", qp_tol)):
             if not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"{label} must be > 0, got {value!r}")
         if qp_solver == "hpipm" and layout is None:
@@ -239,6 +246,7 @@ class RTISolver:
         self.qp_solver, self.iterations = qp_solver, iterations
         self.max_iterations = max_iterations
         self.tol, self.max_violation = float(tol), float(max_violation)
+        self.qp_tol = float(qp_tol)
         self.n_w, self.n_g, self.n_p = w.numel(), g.numel(), p.numel()
         from bayesmpc.control.compile import maybe_jit
 
@@ -337,12 +345,68 @@ class RTISolver:
         outs = [lba, uba, lbd, ubd, grad_p * self.objective_scale, J_p, viol, f_p]
         if self._H is None:
             outs.append(Hp)
+        inner = ca.Function("qp_data", [V, P, LBA, UBA, LBV, UBV], outs)
+        # The numeric inputs of a call are packed into one vector C = [v̄, p, lbg, ubg,
+        # lbx, ubx] (QP order); the iterate is v = v̄ + D, D the sum of the QP steps.
+        sizes = [n_v, self.n_p, n_a, n_a, n_v, n_v]
+        self._offsets = np.cumsum([0, *sizes])
+        C, D = ca.SX.sym("C", int(self._offsets[-1])), ca.SX.sym("D", n_v)
+        parts = [C[int(o) : int(o) + n] for o, n in zip(self._offsets[:-1], sizes, strict=True)]
+        parts[0] = parts[0] + D
         self._qp_data = maybe_jit(
-            ca.Function(f"{name}_qp_data", [V, P, LBA, UBA, LBV, UBV], outs).expand(), jit
+            ca.Function(f"{name}_qp_data", [C, D], inner(*parts)).expand(), jit
         )
+        # The QP's own optimality residual (plugin-independent success test): scaled
+        # stationarity, primal infeasibility and complementarity of (Δ, λ).
+        dv, lx, la = ca.SX.sym("dv", n_v), ca.SX.sym("lx", n_v), ca.SX.sym("la", n_a)
+        gr, Jm = ca.SX.sym("grad", n_v), ca.SX.sym("J", J.sparsity())
+        Hm = ca.SX.sym("H", Hv.sparsity())
+        bl, bu = ca.SX.sym("lba", n_a), ca.SX.sym("uba", n_a)
+        xl, xu = ca.SX.sym("lbd", n_v), ca.SX.sym("ubd", n_v)
+        Jdv = Jm @ dv
+        stat = ca.mmax(ca.fabs(Hm @ dv + gr + Jm.T @ la + lx)) / (1 + ca.mmax(ca.fabs(gr)))
+        prim = ca.mmax(ca.vertcat(ca.fmax(bl - Jdv, Jdv - bu), ca.fmax(xl - dv, dv - xu), 0))
+        big = 1e8  # inactive infinite bounds: a multiplier there is an error, not NaN
+
+        def comp(lam, r, lo, hi):
+            return ca.fmax(
+                ca.fmax(lam, 0) * ca.fmin(hi - r, big), -ca.fmin(lam, 0) * ca.fmin(r - lo, big)
+            )
+
+        cmp = ca.mmax(ca.vertcat(comp(la, Jdv, bl, bu), comp(lx, dv, xl, xu), 0))
+        cmp = cmp / (1 + ca.mmax(ca.fabs(ca.vertcat(la, lx, 0))))
+        kkt = ca.Function(
+            "qp_kkt",
+            [dv, lx, la, gr, Jm, Hm, bl, bu, xl, xu],
+            [ca.fmax(ca.fmax(stat, prim), cmp)],
+        ).expand()
+        # One RTI iteration as one function: QP data at v̄ + D, the QP, its residual,
+        # and the violation and objective of the new iterate (a buffer call: no
+        # NumPy/DM conversion per call)
+        Cm, Dm = ca.MX.sym("C", C.numel()), ca.MX.sym("D", n_v)
+        LX, LA = ca.MX.sym("lam_x", n_v), ca.MX.sym("lam_a", n_a)
+        d = self._qp_data(Cm, Dm)
+        Hq = ca.MX(self._H) if self._H is not None else d[8]
+        sol = self._qp(
+            h=Hq, g=d[4], a=d[5], lba=d[0], uba=d[1], lbx=d[2], ubx=d[3], lam_x0=LX, lam_a0=LA
+        )
+        res = kkt(sol["x"], sol["lam_x"], sol["lam_a"], d[4], d[5], Hq, *d[:4])
+        D1 = Dm + sol["x"]
+        d1 = self._qp_data(Cm, D1)
+        self._step = ca.Function(
+            f"{name}_step",
+            [Cm, Dm, LX, LA],
+            [D1, sol["lam_x"], sol["lam_a"], d1[6], d1[7], res],
+        )
+        self._buf, self._eval = self._step.buffer()
+        self._in = [np.zeros(C.numel()), np.zeros(n_v), np.zeros(n_v), np.zeros(n_a)]
+        self._out = [np.zeros(n_v), np.zeros(n_v), np.zeros(n_a), *(np.zeros(1) for _ in range(3))]
+        for i, arr in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(self._out):
+            self._buf.set_res(i, memoryview(arr))
+        self._n_v, self._n_a = n_v, n_a
         self._stats: dict[str, Any] = {}
-        self._lam_a_zero = np.zeros(self.n_g + n_e)
-        self._lam_v_zero = np.zeros(n_v)
 
     # -- solving ----------------------------------------------------------------------
     def __call__(
@@ -355,97 +419,62 @@ class RTISolver:
         ubg: Any = None,
         lam_x0: Any = None,
         lam_g0: Any = None,
-    ) -> dict[str, ca.DM]:
+    ) -> dict[str, Any]:
         tic = time.perf_counter()
-        n_w, n_g = self.n_w, self.n_g
-        w = np.zeros(n_w) if x0 is None else np.asarray(x0, float).ravel().copy()
-        pv = np.zeros(self.n_p) if p is None else np.asarray(p, float).ravel()
-        lbx = (
-            np.full(n_w, -np.inf)
-            if lbx is None
-            else np.broadcast_to(np.asarray(lbx, float).ravel(), (n_w,))
-        )
-        ubx = (
-            np.full(n_w, np.inf)
-            if ubx is None
-            else np.broadcast_to(np.asarray(ubx, float).ravel(), (n_w,))
-        )
-        lbg = (
-            np.full(n_g, -np.inf)
-            if lbg is None
-            else np.broadcast_to(np.asarray(lbg, float).ravel(), (n_g,))
-        )
-        ubg = (
-            np.full(n_g, np.inf)
-            if ubg is None
-            else np.broadcast_to(np.asarray(ubg, float).ravel(), (n_g,))
-        )
-        src, copy = self._src, self._is_copy
-        lbx_v, ubx_v = lbx[src], ubx[src]
-        lbx_v[copy], ubx_v[copy] = -np.inf, np.inf
-        n_a = self._lam_a_zero.size
-        lbg_a = np.zeros(n_a)
-        ubg_a = np.zeros(n_a)
-        lbg_a[self._g_pos_g], ubg_a[self._g_pos_g] = lbg, ubg
-        lam_a = self._lam_a_zero.copy()
-        if lam_g0 is not None:
-            lam_a[self._g_pos_g] = np.asarray(lam_g0, float).ravel() * self.objective_scale
-        lam_v = self._lam_v_zero.copy()
+        n_w = self.n_w
+        src, pos_w, pos_g, o = self._src, self._pos_w, self._g_pos_g, self._offsets
+        C, D, LX, LA = self._in
+        C[o[0] : o[1]] = 0.0 if x0 is None else np.asarray(x0, float).ravel()[src]
+        C[o[1] : o[2]] = 0.0 if p is None else np.asarray(p, float).ravel()
+        C[o[2] : o[4]] = 0.0  # the rows tying copies are equalities
+        C[o[2] : o[3]][pos_g] = -np.inf if lbg is None else np.asarray(lbg, float).ravel()
+        C[o[3] : o[4]][pos_g] = np.inf if ubg is None else np.asarray(ubg, float).ravel()
+        C[o[4] : o[5]] = -np.inf if lbx is None else np.broadcast_to(np.ravel(lbx), (n_w,))[src]
+        C[o[5] : o[6]] = np.inf if ubx is None else np.broadcast_to(np.ravel(ubx), (n_w,))[src]
+        copy = self._is_copy
+        C[o[4] : o[5]][copy], C[o[5] : o[6]][copy] = -np.inf, np.inf
+        D[:] = 0.0
+        LX[:] = 0.0
+        LA[:] = 0.0
+        scale = self.objective_scale
         if lam_x0 is not None:
-            lam_v[self._pos_w] = np.asarray(lam_x0, float).ravel() * self.objective_scale
-        success, status, qp_iter, n_iter = True, "", 0, 0
-        v = ca.DM(w[src])
-        lam_v, lam_a = ca.DM(lam_v), ca.DM(lam_a)
-        data = self._qp_data(v, pv, lbg_a, ubg_a, lbx_v, ubx_v)
-        viol = np.inf
-        while True:
-            if n_iter >= self.iterations:
-                viol = float(data[6])
-                if viol <= self.tol or n_iter >= self.max_iterations:
-                    break
-            sol = self._qp(
-                h=self._H if self._H is not None else data[8],
-                g=data[4],
-                a=data[5],
-                lba=data[0],
-                uba=data[1],
-                lbx=data[2],
-                ubx=data[3],
-                lam_x0=lam_v,
-                lam_a0=lam_a,
-            )
+            LX[pos_w] = np.asarray(lam_x0, float).ravel() * scale
+        if lam_g0 is not None:
+            LA[pos_g] = np.asarray(lam_g0, float).ravel() * scale
+        D1, lx, la, viol1, f1, res = self._out
+        success, status, n_iter, viol, worst = True, "", 0, np.inf, 0.0
+        while n_iter < self.max_iterations:
+            self._eval()
             n_iter += 1
-            qst = self._qp.stats()
-            status = str(qst.get("return_status", ""))
-            qp_iter += int(qst.get("iter_count", 0) or 0)
-            lam_v, lam_a = sol["lam_x"], sol["lam_a"]
-            if not bool(qst.get("success", False)):
+            worst = max(worst, float(res[0]))
+            if not (np.isfinite(res[0]) and res[0] <= self.qp_tol and np.all(np.isfinite(D1))):
                 success = False
+                status = f"QP not solved (KKT residual {res[0]:.3g})"
                 break
-            v = v + sol["x"]
-            data = self._qp_data(v, pv, lbg_a, ubg_a, lbx_v, ubx_v)
-        f = float(data[7])
-        v = np.asarray(v).ravel()
-        lam_v, lam_a = np.asarray(lam_v).ravel(), np.asarray(lam_a).ravel()
-        w = v[self._pos_w]
+            D[:], LX[:], LA[:] = D1, lx, la
+            viol = float(viol1[0])
+            if n_iter >= self.iterations and viol <= self.tol:
+                break
+        v = C[o[0] : o[1]] + D
+        w = v[pos_w]
+        f = float(f1[0])
         finite = bool(np.all(np.isfinite(v)) and np.isfinite(f) and np.isfinite(viol))
         ok = success and finite and viol <= self.max_violation
-        if success and not ok:
-            status = "non-finite iterate" if not finite else f"constraint violation {viol:.3g}"
+        if success:
+            status = (
+                "solved"
+                if ok
+                else ("non-finite iterate" if not finite else f"constraint violation {viol:.3g}")
+            )
         self._stats = {
             "success": ok,
             "iter_count": n_iter,
-            "qp_iter_count": qp_iter,
             "return_status": status,
             "constraint_violation": viol,
+            "qp_kkt_residual": worst,
             "t_wall_total": time.perf_counter() - tic,
         }
-        return {
-            "x": ca.DM(w),
-            "f": ca.DM(f),
-            "lam_x": ca.DM(lam_v[self._pos_w] / self.objective_scale),
-            "lam_g": ca.DM(lam_a[self._g_pos_g] / self.objective_scale),
-        }
+        return {"x": w, "f": f, "lam_x": LX[pos_w] / scale, "lam_g": LA[pos_g] / scale}
 
     def stats(self) -> dict[str, Any]:
         """What happened in the last call: success, iter_count, return_status, …"""
