@@ -6,7 +6,7 @@ import pytest
 
 from bayesmpc.control import compile as jit
 
-pytestmark = pytest.mark.skipif(not jit.compiler_available(), reason="no C compiler")
+needs_cc = pytest.mark.skipif(not jit.compiler_available(), reason="no C compiler")
 
 
 def _fn(scale: float) -> ca.Function:
@@ -14,6 +14,7 @@ def _fn(scale: float) -> ca.Function:
     return ca.Function("cached_fn", [x], [scale * ca.sin(x), ca.sumsqr(x)], ["x"], ["y", "n"])
 
 
+@needs_cc
 def test_second_build_reuses_the_compiled_library(tmp_path, monkeypatch):
     monkeypatch.setenv(jit.CACHE_ENV, str(tmp_path))
     calls = []
@@ -55,3 +56,22 @@ def test_cache_folder_follows_the_environment(tmp_path, monkeypatch):
 def test_disabled_jit_returns_the_function_itself():
     f = _fn(1.0)
     assert jit.maybe_jit(f, False) is f
+
+
+def test_buffered_function_equals_the_casadi_call():
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 1)
+    # a structurally sparse output (zeros) and a dense one, mapped with a broadcast input
+    stage = ca.Function("st", [x, p], [ca.vertcat(x[0] * p, 0, x[1]), ca.sumsqr(x) * p])
+    fn = stage.map(4)
+    buffered = jit.BufferedFunction(fn)
+    X = np.arange(8.0).reshape(2, 4)
+    for P in (np.array([2.0]), np.array([[1.0, 2.0, 3.0, 4.0]])):
+        got = buffered(X, P)
+        want = [np.array(o) for o in fn(X, P)]
+        for g, w in zip(got, want, strict=True):
+            assert g.shape == w.shape
+            np.testing.assert_array_equal(g, w)
+    with pytest.raises(ValueError, match="expected shape"):
+        buffered(np.zeros(3), np.zeros(1))
+    with pytest.raises(TypeError, match="takes 2 arguments"):
+        buffered(X)

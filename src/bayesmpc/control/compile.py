@@ -20,6 +20,7 @@ import tempfile
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 CACHE_ENV = "BAYESMPC_CACHE_DIR"
 
@@ -90,3 +91,59 @@ def maybe_jit(fn: ca.Function, enabled: bool, flags: tuple[str, ...] = ("-O1",))
     if not enabled or not compiler_available():
         return fn
     return ca.external(fn.name(), str(compiled_library(fn, flags)))
+
+
+class BufferedFunction:
+    """A CasADi function called on NumPy arrays without DM conversions.
+
+    ``fn(*arrays) -> tuple of arrays`` through CasADi's zero-copy buffers: at the sizes of
+    an MPC step, building DMs from NumPy arrays costs more than evaluating the function
+    itself (~50 µs per argument of a few hundred entries). Arguments are dense arrays of
+    the inputs' shapes (their structural nonzeros are read), or one column repeated
+    (as CasADi broadcasts it); outputs are dense arrays
+    of the outputs' shapes, as ``np.array(DM)`` would give them. Not thread-safe (one
+    buffer per instance); the returned arrays are fresh.
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.function = fn
+        self._buf, self._eval = fn.buffer()
+        self._in = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._out = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._shape_in = [fn.size_in(i) for i in range(fn.n_in())]
+        self._shape_out = [fn.size_out(i) for i in range(fn.n_out())]
+        # positions of the nonzeros in the column-major dense arrays (None: dense)
+        self._nz_in = [self._positions(fn.sparsity_in(i)) for i in range(fn.n_in())]
+        self._nz_out = [self._positions(fn.sparsity_out(i)) for i in range(fn.n_out())]
+        for i, arr in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(self._out):
+            self._buf.set_res(i, memoryview(arr))
+
+    @staticmethod
+    def _positions(sp: ca.Sparsity) -> np.ndarray | None:
+        if sp.is_dense():
+            return None
+        rows, cols = sp.get_triplet()
+        return np.asarray(rows, dtype=int) + sp.size1() * np.asarray(cols, dtype=int)
+
+    def __call__(self, *args: np.ndarray) -> tuple[np.ndarray, ...]:
+        if len(args) != len(self._in):
+            raise TypeError(f"{self.function.name()} takes {len(self._in)} arguments")
+        for buf, arg, shape, nz in zip(self._in, args, self._shape_in, self._nz_in, strict=True):
+            a = np.asarray(arg, dtype=float).ravel(order="F")
+            if a.size == shape[0] and shape[1] > 1:  # one column for all, as CasADi does
+                a = np.tile(a, shape[1])
+            if a.size != shape[0] * shape[1]:
+                raise ValueError(f"argument of size {a.size}, expected shape {shape}")
+            buf[:] = a if nz is None else a[nz]
+        self._eval()
+        outs = []
+        for buf, shape, nz in zip(self._out, self._shape_out, self._nz_out, strict=True):
+            if nz is None:
+                dense = buf.copy()
+            else:
+                dense = np.zeros(shape[0] * shape[1])
+                dense[nz] = buf
+            outs.append(dense.reshape(shape, order="F"))
+        return tuple(outs)

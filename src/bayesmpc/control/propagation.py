@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from bayesmpc.control.compile import BufferedFunction
+
 
 def vech_indices(n: int) -> list[tuple[int, int]]:
     """(row, col) pairs of the lower triangle, column by column."""
@@ -106,7 +108,7 @@ class CovariancePropagation:
         object.__setattr__(self, "_function", fn)
         return fn
 
-    def plan_terms(self, horizon: int, jit: bool = False) -> ca.Function:
+    def plan_terms(self, horizon: int, jit: bool = False) -> BufferedFunction:
         """Per-stage terms along a plan, one mapped call (optionally JIT-compiled).
 
         ``(X (nx,N), U (nu,N), p) -> (mean_d (nd,N), jac_d (nd·nz,N), z (nz,N),
@@ -118,7 +120,7 @@ class CovariancePropagation:
         cached = self.__dict__.get(key)
         if cached is not None:
             return cached
-        from bayesmpc.control.compile import maybe_jit
+        from bayesmpc.control.compile import BufferedFunction, maybe_jit
 
         n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
         zs = ca.SX.sym("z", self.mismatch.size1_in(0))
@@ -153,11 +155,11 @@ class CovariancePropagation:
         if self.K is not None:
             A = A + (Fu + B @ J @ Zu) @ ca.DM(self.K)
         stage = ca.Function("plan_stage", [x, u, p], [mean_d, jac_d, z, var_d, ca.vec(A)])
-        fn = stage.map(horizon)
+        fn = BufferedFunction(stage.map(horizon))  # called on NumPy arrays, no DMs
         object.__setattr__(self, key, fn)
         return fn
 
-    def rollout_function(self, horizon: int) -> ca.Function:
+    def rollout_function(self, horizon: int) -> BufferedFunction:
         """``(A (nx·nx, N), var_d (nd, N), vech Σ_0) -> vech Σ_0..N (n_vech, N+1)``, built once.
 
         The covariance recursion along a plan from its per-stage terms, as one expanded
@@ -179,6 +181,7 @@ class CovariancePropagation:
             S = Ak @ S @ Ak.T + B @ ca.diag(var[:, k] + ca.DM(self.sigma_w)) @ B.T
             out.append(vech(S))
         fn = ca.Function("sigma_rollout", [A, var, s0], [ca.horzcat(*out)]).expand()
+        fn = BufferedFunction(fn)
         object.__setattr__(self, key, fn)
         return fn
 
@@ -187,4 +190,4 @@ class CovariancePropagation:
     ) -> np.ndarray:
         """Σ_0..N (N+1, n_vech) from per-stage ``A`` (nx·nx, N) and ``var_d`` (nd, N)."""
         fn = self.rollout_function(A.shape[1])
-        return np.asarray(fn(A, var_d, sigma0_vech)).T
+        return fn(A, var_d, sigma0_vech)[0].T
