@@ -1,17 +1,27 @@
 """Hybrid and stochastic MPC speed on the case study (N = 32, 400 steps).
 
-Prints and records (benchmarks/results/smpc.json) median and p90 step time and the
-total solver time of the closed loop for hybrid-* and smpc-* with the BNN, the exact GP
-on the spec's subset, an exact GP of 350 points, and the sparse GP on the full training
-set; both chance-constraint tightenings for the subset GP; ratios against smpc-bnn from
-the same run. Run:
+Suite ``formulations`` prints and records (benchmarks/results/smpc.json) median and p90
+step time and the total solver time of the closed loop for hybrid-* and smpc-* with the
+BNN, the exact GP on the spec's subset, an exact GP of 350 points, and the sparse GP on
+the full training set; both chance-constraint tightenings for the subset GP; ratios
+against smpc-bnn from the same run.
 
-    python benchmarks/bench_smpc.py --run DIR   # DIR from generate-data + train (all models)
+Suite ``rti`` records (benchmarks/results/rti.json) IPOPT against the real-time
+iteration with each QP solver, for smpc-gp and smpc-bnn on the default settings (JIT
+on): median, p90 and p99 step time, failed steps, IPOPT fallbacks, and the closed-loop
+cost with its ratio to IPOPT's on the same realization (``--runs`` realizations), plus
+a breakdown of one step of IPOPT and of the first RTI solver listed (learned terms,
+back-offs, bounds, the solver's compiled iterations — QP data, QP, checks — and its
+Python, the rest of the step). Run:
+
+    python benchmarks/bench_smpc.py --run DIR                # both suites
+    python benchmarks/bench_smpc.py --run DIR --suite rti --runs 5
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from pathlib import Path
@@ -41,14 +51,183 @@ def exact_gp_of_size(run: Path, n: int, seed: int = 0) -> IndependentOutputs:
     return IndependentOutputs(models, ("X", "S"))
 
 
+RTI_SOLVERS = ("ipopt", "rti-hpipm", "rti-osqp", "rti-piqp", "rti-daqp", "rti-qpoases", "rti-qrqp")
+
+
+def _percentiles(ms: np.ndarray) -> dict[str, float]:
+    return {
+        "median_step_ms": float(np.median(ms)),
+        "p90_step_ms": float(np.percentile(ms, 90)),
+        "p99_step_ms": float(np.percentile(ms, 99)),
+        "max_step_ms": float(np.max(ms)),
+    }
+
+
+class _Timed:
+    """Wraps a callable (and its ``stats``) and records the wall time of each call."""
+
+    def __init__(self, fn, times: list) -> None:
+        self.fn, self.times = fn, times
+
+    def __call__(self, *args, **kwargs):
+        tic = time.perf_counter()
+        out = self.fn(*args, **kwargs)
+        self.times.append(time.perf_counter() - tic)
+        return out
+
+    def stats(self):
+        return self.fn.stats()
+
+
+def _profile_step(controller, name, wwtp, cl) -> dict[str, float]:
+    """Median ms per step of each part of one MPC step (a second closed loop, instrumented)."""
+    parts: dict[str, list] = {k: [] for k in ("plan_terms", "backoff", "bounds", "step")}
+    controller._plan_terms = _Timed(controller._plan_terms, parts["plan_terms"])
+    controller._zero_order_backoff = _Timed(controller._zero_order_backoff, parts["backoff"])
+    controller._constraint_bounds = _Timed(controller._constraint_bounds, parts["bounds"])
+    controller.make_step = _Timed(controller.make_step, parts["step"])
+    solver = controller._solver
+    primary = getattr(solver, "primary", None)
+    if primary is not None:
+        parts["compiled_iterations"], parts["solver_call"] = [], []
+        primary._eval = _Timed(primary._eval, parts["compiled_iterations"])
+        solver.primary = _Timed(primary, parts["solver_call"])
+    _, s = run_episode(controller, name, wwtp, cl, seed=0, run=0)
+    n = s["n_steps"]
+    out = {f"{k}_ms_per_step": float(np.sum(v) * 1e3 / n) for k, v in parts.items()}
+    out["step_median_ms"] = float(np.median(parts["step"]) * 1e3)
+    inner = sum(out[f"{k}_ms_per_step"] for k in ("plan_terms", "backoff", "bounds"))
+    inner += out.get("solver_call_ms_per_step", 0.0)
+    out["rest_ms_per_step"] = out["step_ms_per_step"] - inner
+    if primary is not None:  # the RTI's Python around its compiled iterations
+        out["solver_python_ms_per_step"] = (
+            out["solver_call_ms_per_step"] - out["compiled_iterations_ms_per_step"]
+        )
+    return out
+
+
+def rti_suite(run: Path, days: float, runs: int, solvers: tuple[str, ...]) -> None:
+    """IPOPT against the real-time iteration (see the module doc); writes rti.json."""
+    wwtp = WWTPSettings()
+    models = load_models(run)
+    rows = []
+    profiles = {}
+    for name in ("smpc-gp", "smpc-bnn"):
+        ref_cost: dict[int, float] = {}
+        for solver in solvers:
+            cl = ClosedLoopSettings(days=days, solver=solver)
+            tic = time.perf_counter()
+            controller = build_controller(name, models, wwtp, cl)
+            build_s = time.perf_counter() - tic
+            fallbacks: list[bool] = []
+            iters: list[int] = []
+            reasons: dict[str, int] = {}
+            step = controller.make_step
+
+            def counted(
+                x, p, t=0.0, step=step, controller=controller, fb=fallbacks, it=iters, why=reasons
+            ):
+                u = step(x, p, t)
+                fb.append(controller.stats.solver_fallback)
+                it.append(controller.stats.iterations)
+                if controller.stats.solver_fallback:
+                    reason = str(controller._solver.stats().get("primary_status", ""))
+                    reason = reason.split(" (")[0].rstrip("0123456789.e-+ ")
+                    why[reason] = why.get(reason, 0) + 1
+                return u
+
+            controller.make_step = counted
+            ms, costs, ratios, failures, violations = [], [], [], 0, 0
+            for r in range(runs):
+                traj, s = run_episode(controller, name, wwtp, cl, seed=0, run=r)
+                ms.append(traj.solve_time_s * 1e3)
+                costs.append(s["cost"])
+                if solver == "ipopt":
+                    ref_cost[r] = s["cost"]
+                if r in ref_cost:
+                    ratios.append(s["cost"] / ref_cost[r])
+                failures += s["failures"]
+                violations += s["violations"]
+            ms_all = np.concatenate(ms)
+            row = {
+                "controller": name,
+                "solver": solver,
+                "jit": cl.jit,
+                "runs": runs,
+                "steps": int(ms_all.size),
+                "build_s": build_s,
+                **_percentiles(ms_all),
+                "failures": failures,
+                "fallbacks": int(np.sum(fallbacks)),
+                "fallbacks_after_first_step": int(
+                    sum(np.sum(f[1:]) for f in np.array_split(np.array(fallbacks), runs))
+                ),
+                "fallback_reasons": reasons,
+                "iterations_mean": float(np.mean(iters)),
+                "violations": violations,
+                "cost_run0": costs[0],
+                "cost_ratio_vs_ipopt_mean": float(np.mean(ratios)) if ratios else None,
+                "cost_ratio_vs_ipopt_max": float(np.max(ratios)) if ratios else None,
+            }
+            rows.append(row)
+            print(
+                f"{name:9s} {solver:12s} median {row['median_step_ms']:6.2f} p90 "
+                f"{row['p90_step_ms']:6.2f} p99 {row['p99_step_ms']:6.2f} ms fails {failures} "
+                f"fallbacks {row['fallbacks']} (after step 0: "
+                f"{row['fallbacks_after_first_step']}) cost ratio "
+                f"{row['cost_ratio_vs_ipopt_mean'] or float('nan'):.5f} (max "
+                f"{row['cost_ratio_vs_ipopt_max'] or float('nan'):.5f}) build {build_s:4.1f} s",
+                flush=True,
+            )
+            if solver in ("ipopt", "rti") or solver == solvers[1]:
+                cl1 = ClosedLoopSettings(days=days, solver=solver)
+                profiles[f"{name}/{solver}"] = _profile_step(
+                    build_controller(name, models, wwtp, cl1), name, wwtp, cl1
+                )
+                print(
+                    "  profile (ms per step):",
+                    {k: round(v, 3) for k, v in profiles[f"{name}/{solver}"].items()},
+                    flush=True,
+                )
+    write_json(
+        RESULTS / "rti.json",
+        {
+            "machine": platform.machine(),
+            "days": days,
+            "horizon": 32,
+            "runs": runs,
+            "load_average_1min_at_end": os.getloadavg()[0],
+            "rows": rows,
+            "profile": profiles,
+        },
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="trained run directory")
     parser.add_argument("--steps-days", type=float, default=50.0, help="closed-loop length, d")
+    parser.add_argument(
+        "--suite", choices=("all", "formulations", "rti"), default="all", help="what to run"
+    )
+    parser.add_argument("--runs", type=int, default=1, help="realizations in the rti suite")
+    parser.add_argument(
+        "--solvers",
+        default=",".join(RTI_SOLVERS),
+        help="solvers of the rti suite, comma-separated (ipopt first: the cost reference)",
+    )
     args = parser.parse_args()
+    if args.suite in ("all", "rti"):
+        rti_suite(args.run, args.steps_days, args.runs, tuple(args.solvers.split(",")))
+    if args.suite in ("all", "formulations"):
+        formulations_suite(args.run, args.steps_days)
+
+
+def formulations_suite(run: Path, days: float) -> None:
+    """The formulations and models of the module doc; writes smpc.json."""
     wwtp = WWTPSettings()
-    models = load_models(args.run)
-    gp350 = {"gp": exact_gp_of_size(args.run, 350)}
+    models = load_models(run)
+    gp350 = {"gp": exact_gp_of_size(run, 350)}
     base = {"tightening": "zero-order", "learned_mean": "linearized", "jit": False}
     cases = [
         ("hybrid-bnn", "bnn", models, base),
@@ -66,7 +245,7 @@ def main() -> None:
     ]
     rows = []
     for name, label, mdl, opts in cases:
-        cl = ClosedLoopSettings(days=args.steps_days, **opts)
+        cl = ClosedLoopSettings(days=days, **opts)
         tic = time.perf_counter()
         controller = build_controller(name, mdl, wwtp, cl)
         build_s = time.perf_counter() - tic
@@ -113,7 +292,7 @@ def main() -> None:
     )
     write_json(
         RESULTS / "smpc.json",
-        {"machine": platform.machine(), "rows": rows, "days": args.steps_days, "horizon": 32},
+        {"machine": platform.machine(), "rows": rows, "days": days, "horizon": 32},
     )
 
 

@@ -78,6 +78,12 @@ _QUIET: dict[str, dict[str, Any]] = {
 }
 
 
+_BOUND_LIMIT: dict[str, float] = {"piqp": 1e3, "daqp": 1e3}
+"""Plugins whose QP gets finite bounds: PIQP prints a warning per call for a constraint
+with both bounds infinite (the band before it starts). HPIPM gets the same through
+its own ``inf`` option."""
+
+
 @dataclass(frozen=True)
 class StageStructure:
     """A stage-wise reordering of an OCP's QP, as HPIPM needs it.
@@ -206,6 +212,9 @@ class RTISolver:
         to the gradient, primal infeasibility, complementarity, on the QP scaled to a
         unit Hessian) is below this; checked in the same compiled call, for every QP
         plugin alike (their status flags are not reachable from a compiled call).
+    bound_limit:
+        Clip the QP's bounds (in the NLP's scaled units) to ±this, for plugins that
+        handle infinite bounds badly (``"auto"``: :data:`_BOUND_LIMIT`; ``None``: never).
     qp_options:
         Extra options of the QP plugin (merged into bayesmpc's quiet defaults).
     jit:
@@ -223,6 +232,7 @@ class RTISolver:
         tol: float = 1e-3,
         max_violation: float = 1e-2,
         qp_tol: float = 1e-6,
+        bound_limit: float | str | None = "auto",
         qp_options: dict[str, Any] | None = None,
         jit: bool = False,
         name: str = "rti",
@@ -247,6 +257,7 @@ class RTISolver:
         self.max_iterations = max_iterations
         self.tol, self.max_violation = float(tol), float(max_violation)
         self.qp_tol = float(qp_tol)
+        self.bound_limit = _BOUND_LIMIT.get(qp_solver) if bound_limit == "auto" else bound_limit
         self.n_w, self.n_g, self.n_p = w.numel(), g.numel(), p.numel()
         from bayesmpc.control.compile import maybe_jit
 
@@ -342,6 +353,9 @@ class RTISolver:
         LBV, UBV = ca.SX.sym("lbx", n_v), ca.SX.sym("ubx", n_v)
         lba, uba, lbd, ubd = LBA - g_p, UBA - g_p, LBV - V, UBV - V
         viol = ca.mmax(ca.vertcat(ca.fmax(lba, -uba), ca.fmax(lbd, -ubd), 0))
+        if self.bound_limit is not None:  # infinite bounds made finite for this plugin
+            lim = self.bound_limit
+            lba, uba, lbd, ubd = (ca.fmin(ca.fmax(b, -lim), lim) for b in (lba, uba, lbd, ubd))
         outs = [lba, uba, lbd, ubd, grad_p * self.objective_scale, J_p, viol, f_p]
         if self._H is None:
             outs.append(Hp)

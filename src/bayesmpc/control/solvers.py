@@ -17,7 +17,15 @@ by IPOPT (built on first need), see :class:`FallbackSolver`. fatrop (structure
 detection) raised inside the solver on this transcription, and CasADi's sqpmethod with
 qrqp or OSQP did not converge within 100 iterations, so they are not offered."""
 
-RTI_OPTIONS = ("iterations", "max_iterations", "tol", "max_violation", "qp_tol", "qp_options")
+RTI_OPTIONS = (
+    "iterations",
+    "max_iterations",
+    "tol",
+    "max_violation",
+    "qp_tol",
+    "bound_limit",
+    "qp_options",
+)
 """Options of the ``rti`` solvers (see :class:`~bayesmpc.control.rti.RTISolver`)."""
 
 
