@@ -8,7 +8,8 @@ against smpc-bnn from the same run.
 
 Suite ``rti`` records (benchmarks/results/rti.json) IPOPT against the real-time
 iteration with each QP solver, for smpc-gp and smpc-bnn on the default settings (JIT
-on): median, p90 and p99 step time, failed steps, IPOPT fallbacks, and the closed-loop
+on): median, p90 and p99 step time (wall clock, and the process's CPU time, which other
+load on a shared machine inflates less), failed steps, IPOPT fallbacks, and the closed-loop
 cost with its ratio to IPOPT's on the same realization (``--runs`` realizations), plus
 a breakdown of one step of IPOPT and of the first RTI solver listed (learned terms,
 back-offs, bounds, the solver's compiled iterations — QP data, QP, checks — and its
@@ -122,12 +123,23 @@ def rti_suite(run: Path, days: float, runs: int, solvers: tuple[str, ...]) -> No
             fallbacks: list[bool] = []
             iters: list[int] = []
             reasons: dict[str, int] = {}
+            cpu: list[float] = []
             step = controller.make_step
 
             def counted(
-                x, p, t=0.0, step=step, controller=controller, fb=fallbacks, it=iters, why=reasons
+                x,
+                p,
+                t=0.0,
+                step=step,
+                controller=controller,
+                fb=fallbacks,
+                it=iters,
+                why=reasons,
+                cpu=cpu,
             ):
+                tic = time.process_time()
                 u = step(x, p, t)
+                cpu.append(time.process_time() - tic)
                 fb.append(controller.stats.solver_fallback)
                 it.append(controller.stats.iterations)
                 if controller.stats.solver_fallback:
@@ -157,6 +169,7 @@ def rti_suite(run: Path, days: float, runs: int, solvers: tuple[str, ...]) -> No
                 "steps": int(ms_all.size),
                 "build_s": build_s,
                 **_percentiles(ms_all),
+                **{f"cpu_{k}": v for k, v in _percentiles(np.array(cpu) * 1e3).items()},
                 "failures": failures,
                 "fallbacks": int(np.sum(fallbacks)),
                 "fallbacks_after_first_step": int(
@@ -172,7 +185,8 @@ def rti_suite(run: Path, days: float, runs: int, solvers: tuple[str, ...]) -> No
             rows.append(row)
             print(
                 f"{name:9s} {solver:12s} median {row['median_step_ms']:6.2f} p90 "
-                f"{row['p90_step_ms']:6.2f} p99 {row['p99_step_ms']:6.2f} ms fails {failures} "
+                f"{row['p90_step_ms']:6.2f} p99 {row['p99_step_ms']:6.2f} ms (CPU median "
+                f"{row['cpu_median_step_ms']:6.2f} p99 {row['cpu_p99_step_ms']:6.2f}) fails {failures} "
                 f"fallbacks {row['fallbacks']} (after step 0: "
                 f"{row['fallbacks_after_first_step']}) cost ratio "
                 f"{row['cost_ratio_vs_ipopt_mean'] or float('nan'):.5f} (max "
