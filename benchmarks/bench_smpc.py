@@ -52,7 +52,7 @@ def exact_gp_of_size(run: Path, n: int, seed: int = 0) -> IndependentOutputs:
     return IndependentOutputs(models, ("X", "S"))
 
 
-RTI_SOLVERS = ("ipopt", "rti-hpipm", "rti-osqp", "rti-piqp", "rti-daqp", "rti-qpoases", "rti-qrqp")
+RTI_SOLVERS = ("ipopt", "rti-hpipm", "rti-piqp", "rti-osqp", "rti-daqp", "rti-qpoases", "rti-qrqp")
 
 
 def _percentiles(ms: np.ndarray) -> dict[str, float]:
@@ -107,7 +107,9 @@ def _profile_step(controller, name, wwtp, cl) -> dict[str, float]:
     return out
 
 
-def rti_suite(run: Path, days: float, runs: int, solvers: tuple[str, ...]) -> None:
+def rti_suite(
+    run: Path, days: float, runs: int, solvers: tuple[str, ...], out: Path | None = None
+) -> None:
     """IPOPT against the real-time iteration (see the module doc); writes rti.json."""
     wwtp = WWTPSettings()
     models = load_models(run)
@@ -193,7 +195,7 @@ def rti_suite(run: Path, days: float, runs: int, solvers: tuple[str, ...]) -> No
                 f"{row['cost_ratio_vs_ipopt_max'] or float('nan'):.5f}) build {build_s:4.1f} s",
                 flush=True,
             )
-            if solver in ("ipopt", "rti") or solver == solvers[1]:
+            if (solver in ("ipopt", "rti") or solver == solvers[1]) and runs == 1:
                 cl1 = ClosedLoopSettings(days=days, solver=solver)
                 profiles[f"{name}/{solver}"] = _profile_step(
                     build_controller(name, models, wwtp, cl1), name, wwtp, cl1
@@ -204,7 +206,7 @@ def rti_suite(run: Path, days: float, runs: int, solvers: tuple[str, ...]) -> No
                     flush=True,
                 )
     write_json(
-        RESULTS / "rti.json",
+        out or RESULTS / "rti.json",
         {
             "machine": platform.machine(),
             "days": days,
@@ -230,9 +232,10 @@ def main() -> None:
         default=",".join(RTI_SOLVERS),
         help="solvers of the rti suite, comma-separated (ipopt first: the cost reference)",
     )
+    parser.add_argument("--out", type=Path, default=None, help="rti suite's JSON file")
     args = parser.parse_args()
     if args.suite in ("all", "rti"):
-        rti_suite(args.run, args.steps_days, args.runs, tuple(args.solvers.split(",")))
+        rti_suite(args.run, args.steps_days, args.runs, tuple(args.solvers.split(",")), args.out)
     if args.suite in ("all", "formulations"):
         formulations_suite(args.run, args.steps_days)
 

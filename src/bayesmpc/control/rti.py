@@ -202,8 +202,9 @@ class RTISolver:
         the iterate (max over ``g`` and ``x`` bounds, in the NLP's scaled units)
         exceeds ``tol`` (strongly nonlinear transients); ``= iterations`` for a fixed
         count.
-    tol:
-        Constraint violation below which no further iteration is done.
+    tol, step_tol:
+        No further iteration is done once the constraint violation is below ``tol``
+        and the last step (max norm, scaled units) below ``step_tol``.
     max_violation:
         A step whose final constraint violation exceeds this is reported as
         unsuccessful (the caller falls back).
@@ -232,6 +233,7 @@ class RTISolver:
         tol: float = 1e-3,
         max_violation: float = 1e-2,
         qp_tol: float = 1e-6,
+        step_tol: float = 0.1,
         bound_limit: float | str | None = "auto",
         qp_options: dict[str, Any] | None = None,
         jit: bool = False,
@@ -245,7 +247,8 @@ class RTISolver:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{label} must be an integer >= 1, got {value!r}")
         max_iterations = max(max_iterations, iterations)
-        for label, value in (("tol", tol), ("max_violation", max_violation), ("qp_tol", qp_tol)):
+        positive = (("tol", tol), ("max_violation", max_violation), ("qp_tol", qp_tol))
+        for label, value in (*positive, ("step_tol", step_tol)):
             if not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"{label} must be > 0, got {value!r}")
         if qp_solver == "hpipm" and layout is None:
@@ -256,7 +259,7 @@ class RTISolver:
         self.qp_solver, self.iterations = qp_solver, iterations
         self.max_iterations = max_iterations
         self.tol, self.max_violation = float(tol), float(max_violation)
-        self.qp_tol = float(qp_tol)
+        self.qp_tol, self.step_tol = float(qp_tol), float(step_tol)
         self.bound_limit = _BOUND_LIMIT.get(qp_solver) if bound_limit == "auto" else bound_limit
         self.n_w, self.n_g, self.n_p = w.numel(), g.numel(), p.numel()
         from bayesmpc.control.compile import maybe_jit
@@ -465,9 +468,10 @@ class RTISolver:
                 success = False
                 status = f"QP not solved (KKT residual {res[0]:.3g})"
                 break
+            step = float(np.max(np.abs(D1 - D), initial=0.0))
             D[:], LX[:], LA[:] = D1, lx, la
             viol = float(viol1[0])
-            if n_iter >= self.iterations and viol <= self.tol:
+            if n_iter >= self.iterations and viol <= self.tol and step <= self.step_tol:
                 break
         v = C[o[0] : o[1]] + D
         w = v[pos_w]
