@@ -161,6 +161,11 @@ class ClosedLoopSettings(Settings):
     caution: bool = setting(
         False, "inflate the learned variance away from the training inputs (learning/support.py)"
     )
+    solver: str = setting(
+        "ipopt",
+        "MPC solver: ipopt, or rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP "
+        "step per MPC step, IPOPT on its failed or poor steps)",
+    )
 
     def validate(self) -> None:
         check_positive("days", self.days)
@@ -182,6 +187,9 @@ class ClosedLoopSettings(Settings):
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
         check_int("passes", self.passes, minimum=1)
+        from bayesmpc.control.solvers import check_solver
+
+        check_solver(self.solver)
         if self.learned_mean not in ("exact", "linearized"):
             raise ValueError(
                 f"learned_mean must be 'exact' or 'linearized', got {self.learned_mean!r}"
@@ -294,6 +302,7 @@ def build_controller(
         jit=cl.jit,
         passes=cl.passes,
         disturbance=disturbance,
+        solver=cl.solver,
     )
 
 
