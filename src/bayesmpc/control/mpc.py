@@ -34,6 +34,7 @@ class StepStats:
     iterations: int = 0
     solve_time_s: float = 0.0
     fallback: bool = False
+    solver_fallback: bool = False  # an RTI step re-solved by IPOPT
     slack_max: float = 0.0
     slack_next: float = float("nan")
     predicted_next: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -58,7 +59,10 @@ class MPC:
         Optional function of the stage times giving time-varying bounds on the
         soft states (e.g. a band that is known over the whole horizon).
     solver:
-        One of :data:`bayesmpc.control.solvers.SOLVERS`.
+        One of :data:`bayesmpc.control.solvers.SOLVERS`: ``"ipopt"``, or ``"rti"`` /
+        ``"rti-<qp>"`` (real-time iteration, IPOPT on its failed or poor steps).
+    solver_options:
+        Options of the RTI solvers (:data:`bayesmpc.control.solvers.RTI_OPTIONS`).
     max_iter, tol, hessian:
         IPOPT iteration limit, tolerance and Hessian (``"exact"`` or ``"limited-memory"``).
     jit:
@@ -100,6 +104,7 @@ class MPC:
         u_init: np.ndarray | None = None,
         sigma0: np.ndarray | None = None,
         disturbance: DisturbanceModel | None = None,
+        solver_options: dict[str, Any] | None = None,
     ) -> None:
         if disturbance is not None and not isinstance(disturbance, DisturbanceModel):
             raise TypeError(
@@ -118,7 +123,16 @@ class MPC:
         self.jit = jit
         self.passes = check_int("passes", passes, minimum=1)
         nlp, self.layout = transcribe(ocp)
-        self._solver = build_solver(nlp, solver, max_iter=max_iter, tol=tol, hessian=hessian)
+        self._solver = build_solver(
+            nlp,
+            solver,
+            max_iter=max_iter,
+            tol=tol,
+            hessian=hessian,
+            layout=self.layout,
+            jit=jit,
+            options=solver_options,
+        )
         self.soft_bounds = soft_bounds
         self.set_reference(x_ref, u_ref)
         self._u_init = (
@@ -233,6 +247,7 @@ class MPC:
             status=str(st.get("return_status", "")),
             iterations=iterations,
             solve_time_s=elapsed,
+            solver_fallback=bool(st.get("fallback", False)),
         )
         if success:
             u = w[lay.u[0]] * ocp.u_scale

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from bayesmpc.control.compile import BufferedFunction
+
 
 def vech_indices(n: int) -> list[tuple[int, int]]:
     """(row, col) pairs of the lower triangle, column by column."""
@@ -115,7 +117,7 @@ class CovariancePropagation:
         object.__setattr__(self, "_function", fn)
         return fn
 
-    def plan_terms(self, horizon: int, jit: bool = False) -> ca.Function:
+    def plan_terms(self, horizon: int, jit: bool = False) -> BufferedFunction:
         """Per-stage terms along a plan, one mapped call (optionally JIT-compiled).
 
         ``(X (nx,N), U (nu,N), P (np,N)) -> (mean_d (nd,N), jac_d (nd·nz,N), z (nz,N),
@@ -129,7 +131,7 @@ class CovariancePropagation:
         cached = self.__dict__.get(key)
         if cached is not None:
             return cached
-        from bayesmpc.control.compile import maybe_jit
+        from bayesmpc.control.compile import BufferedFunction, maybe_jit
 
         n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
         zs = ca.SX.sym("z", self.mismatch.size1_in(0))
@@ -170,7 +172,44 @@ class CovariancePropagation:
         stage = ca.Function(
             "plan_stage", [x, u, p], [mean_d, jac_d, z, var_d, ca.vec(A), ca.vec(Fp)]
         )
-        fn = stage.map(horizon)
+        fn = BufferedFunction(stage.map(horizon))  # called on NumPy arrays, no DMs
+        object.__setattr__(self, key, fn)
+        return fn
+
+    def rollout_function(self, horizon: int, n_params: int = 0) -> BufferedFunction:
+        """The covariance recursion along a plan from its per-stage terms, built once.
+
+        ``(A (nx·nx, N), var_d (nd, N), vech Σ_0) -> vech Σ_0..N (n_vech, N+1)``; with
+        ``n_params > 0`` also ``E (nx·np, N)`` and ``Σ_P (N·np, N·np)`` as inputs and the
+        parameter term ``G_k Σ_P G_kᵀ`` added. One expanded SX function (no per-stage
+        Python loop at run time).
+        """
+        key = f"_rollout_{horizon}_{n_params}"
+        cached = self.__dict__.get(key)
+        if cached is not None:
+            return cached
+        n, nd, N, q = self.nx, self.B.shape[1], horizon, n_params
+        A = ca.SX.sym("A", n * n, N)
+        var = ca.SX.sym("var_d", nd, N)
+        s0 = ca.SX.sym("sigma0", self.n_vech)
+        E = ca.SX.sym("E", n * q, N)
+        SP = ca.SX.sym("param_cov", N * q, N * q)
+        B = ca.DM(self.B)
+        S = sym_from_vech(s0, n)
+        G = ca.SX.zeros(n, N * q)
+        out = [s0]
+        for k in range(N):
+            Ak = ca.reshape(A[:, k], n, n)
+            S = Ak @ S @ Ak.T + B @ ca.diag(var[:, k] + ca.DM(self.sigma_w)) @ B.T
+            if q:
+                G = Ak @ G
+                G[:, k * q : (k + 1) * q] += ca.reshape(E[:, k], n, q)
+                out.append(vech(S + G @ SP @ G.T))
+            else:
+                out.append(vech(S))
+        inputs = [A, var, s0, E, SP] if q else [A, var, s0]
+        fn = ca.Function("sigma_rollout", inputs, [ca.horzcat(*out)]).expand()
+        fn = BufferedFunction(fn)
         object.__setattr__(self, key, fn)
         return fn
 
@@ -187,24 +226,8 @@ class CovariancePropagation:
         With ``E`` (nx·np, N) and ``param_cov`` (N·np, N·np, stage-major) the
         covariance of uncertain, correlated stage parameters is added.
         """
-        n, N = self.nx, A.shape[1]
-        rows, cols = np.array(vech_indices(n)).T
-        S = np.zeros((n, n))
-        S[rows, cols] = S[cols, rows] = sigma0_vech
-        out = np.zeros((N + 1, self.n_vech))
-        out[0] = S[rows, cols]
-        B = self.B
-        with_params = E is not None and param_cov is not None and np.any(param_cov)
-        if with_params:
-            n_p = E.shape[0] // n
-            G = np.zeros((n, N * n_p))
-        for k in range(N):
-            Ak = A[:, k].reshape(n, n, order="F")
-            S = Ak @ S @ Ak.T + (B * (var_d[:, k] + self.sigma_w)) @ B.T
-            total = S
-            if with_params:
-                G = Ak @ G
-                G[:, k * n_p : (k + 1) * n_p] += E[:, k].reshape(n, n_p, order="F")
-                total = S + G @ param_cov @ G.T
-            out[k + 1] = total[rows, cols]
-        return out
+        N = A.shape[1]
+        if E is None or param_cov is None or not np.any(param_cov):
+            return self.rollout_function(N)(A, var_d, sigma0_vech)[0].T
+        fn = self.rollout_function(N, E.shape[0] // self.nx)
+        return fn(A, var_d, sigma0_vech, E, param_cov)[0].T

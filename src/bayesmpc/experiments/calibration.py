@@ -261,7 +261,9 @@ def cli_main(args: argparse.Namespace) -> int:
 
     record = calibrate(
         args.run,
-        tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
+        tuple(args.controllers)
+        if not isinstance(args.controllers, str)
+        else tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
         config=load_config(args.config),
         workers=args.workers,
         scheduler=args.scheduler,

@@ -192,20 +192,26 @@ def std_heatmaps_figure(
     gx: ArrayLike,
     gy: ArrayLike,
     maps: Mapping[str, Mapping[str, ArrayLike]],
-    points: ArrayLike,
+    points: ArrayLike | Mapping[str, tuple[ArrayLike, str]],
     xlabel: str,
     ylabel: str,
     units: str,
     point_label: str = "training points",
     log: bool = True,
     title: str = "Predictive standard deviation (latent, without noise)",
+    markers: Mapping[str, tuple[ArrayLike, str]] | None = None,
+    contour: Mapping[str, tuple[ArrayLike, float, str]] | None = None,
 ) -> Figure:
     """Heat maps of predictive standard deviations: one row per output, one column per model.
 
     ``maps[output][model]`` is an array (len(gy), len(gx)) in ``units`` over the grid
-    ``gx`` x ``gy``; ``points`` (n, 2) are drawn on top. Every row shares one colour
-    scale and one colour bar, so models are comparable per output; the scale is
-    logarithmic if ``log`` (standard deviations often span orders of magnitude).
+    ``gx`` x ``gy``. ``points`` (n, 2) are drawn on top of every panel, or, as a mapping
+    ``{model: (points, label)}``, each model's own training points. ``markers``
+    ``{model: (points, label)}`` adds highlighted points (e.g. inducing inputs);
+    ``contour`` ``{model: (field, level, label)}`` a contour line of ``field`` (same
+    grid) at ``level``. Every row shares one colour scale and one colour bar, so models
+    are comparable per output; the scale is logarithmic if ``log`` (standard
+    deviations often span orders of magnitude).
     """
     import numpy as np
     from matplotlib.colors import LogNorm, Normalize
@@ -220,7 +226,11 @@ def std_heatmaps_figure(
         sharex=True,
         sharey=True,
     )
-    points = np.asarray(points, dtype=float)
+    if isinstance(points, Mapping):
+        per_model = {m: (np.asarray(p, dtype=float), lab) for m, (p, lab) in points.items()}
+    else:
+        per_model = {m: (np.asarray(points, dtype=float), point_label) for m in models}
+    seen: set[str] = set()
     for r, output in enumerate(outputs):
         values = [np.asarray(maps[output][m], dtype=float) for m in models]
         lo = min(float(v.min()) for v in values)
@@ -232,16 +242,47 @@ def std_heatmaps_figure(
             mesh = ax.pcolormesh(
                 gx, gy, value, norm=norm, cmap="viridis", shading="nearest", rasterized=True
             )
+            pts, lab = per_model[model]
             ax.scatter(
-                points[:, 0],
-                points[:, 1],
-                s=1.0,
+                pts[:, 0],
+                pts[:, 1],
+                s=1.0 if len(pts) > 300 else 4.0,
                 c="w",
                 edgecolors="none",
-                alpha=0.5,
-                label=point_label if r == 0 and c == 0 else None,
+                alpha=0.5 if len(pts) > 300 else 0.9,
+                label=lab if r == 0 and lab not in seen else None,
                 rasterized=True,
             )
+            seen.add(lab)
+            if markers and model in markers:
+                mp, mlab = markers[model]
+                mp = np.asarray(mp, dtype=float)
+                ax.scatter(
+                    mp[:, 0],
+                    mp[:, 1],
+                    s=14,
+                    marker="x",
+                    c="tab:red",
+                    lw=0.8,
+                    label=mlab if r == 0 and mlab not in seen else None,
+                )
+                seen.add(mlab)
+            if contour and model in contour:
+                field, level, clab = contour[model]
+                ax.contour(
+                    gx,
+                    gy,
+                    np.asarray(field),
+                    levels=[level],
+                    colors="tab:orange",
+                    linewidths=0.9,
+                    linestyles="--",
+                )
+                if r == 0 and clab not in seen:
+                    ax.plot([], [], color="tab:orange", ls="--", lw=0.9, label=clab)
+                    seen.add(clab)
+            ax.set_xlim(float(np.min(gx)), float(np.max(gx)))
+            ax.set_ylim(float(np.min(gy)), float(np.max(gy)))
             ax.set_title(f"{model}: std of {output}", fontsize=9)
             if r == len(outputs) - 1:
                 ax.set_xlabel(xlabel)
@@ -254,15 +295,29 @@ def std_heatmaps_figure(
             if len(ticks) >= 2:
                 bar.set_ticks(ticks, labels=[f"{v:g}" for v in ticks])
                 bar.minorticks_off()
-    handles, labels = axes[0][0].get_legend_handles_labels()
+    handles, labels = [], []
+    for ax in axes[0]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
     legend = fig.legend(
-        handles, labels, loc="outside lower center", markerscale=6, fontsize=8, frameon=False
+        handles,
+        labels,
+        loc="outside lower center",
+        markerscale=3,
+        fontsize=8,
+        frameon=False,
+        ncol=min(len(labels), 2),
     )
-    for handle in legend.legend_handles:
-        handle.set_facecolor("w")
-        handle.set_edgecolor("k")
-        handle.set_linewidth(0.5)
-        handle.set_alpha(1.0)
+    for handle, lab in zip(legend.legend_handles, labels, strict=True):
+        if "inducing" in lab or "support" in lab or "steady state" in lab or handle is None:
+            continue
+        if hasattr(handle, "set_facecolor"):
+            handle.set_facecolor("w")
+            handle.set_edgecolor("k")
+            handle.set_linewidth(0.5)
+            handle.set_alpha(1.0)
     fig.suptitle(title, fontsize=11)
     return fig
 
@@ -401,4 +456,159 @@ def tradeoff_figure(
     ax.set_ylabel("step violation rate [%]")
     ax_g.set_xlabel("back-off multiplier γ [-]")
     ax_g.set_ylabel("violation rate [%]")
+    return fig
+
+
+def step_bands_figure(
+    table,
+    state: str,
+    models: Sequence[str],
+    model_labels: Mapping[str, str],
+    targets: Mapping[str, Mapping],
+    level: float,
+    ylabel: str,
+    time_unit: str = "d",
+    F_unit: str = "L/d",
+) -> Figure:
+    """Open-loop predictive bands of each hybrid model (columns) for each step target (rows).
+
+    ``table`` is the long table of :func:`bayesmpc.experiments.evaluate.step_band_study`
+    (columns ``target_F, t, system, caution, <state>_mean, <state>_std``); ``targets``
+    its ``metrics["targets"]`` (for the titles: outside the data, coverage). The band
+    is ``mean ± z std`` with ``z`` the central-``level`` Gaussian quantile, without
+    (dark) and with (light) the data-support caution.
+    """
+    import numpy as np
+    from scipy.stats import norm
+
+    q = float(norm.ppf(0.5 + level / 2))
+    keys = list(targets)
+    fig, axes = styled_figure(
+        len(keys),
+        len(models),
+        figsize=(3.0 * len(models) + 0.6, 1.0 + 2.1 * len(keys)),
+        squeeze=False,
+        sharex=True,
+    )
+    for r, key in enumerate(keys):
+        entry = targets[key]
+        F = entry["F"]
+        part = table[table["target_F"] == F]
+        plant = part[part["system"] == "plant"]
+        nominal = part[part["system"] == "nominal"]
+        lows, highs = [], []
+        for c, kind in enumerate(models):
+            ax = axes[r][c]
+            name = f"nominal+{kind}"
+            color = f"C{c}"
+            for caution, alpha, lab in (
+                (True, 0.15, f"{level:.0%} band, with caution"),
+                (False, 0.4, f"{level:.0%} band, without caution"),
+            ):
+                rows = part[(part["system"] == name) & (part["caution"] == caution)]
+                m, s = rows[f"{state}_mean"].to_numpy(), rows[f"{state}_std"].to_numpy()
+                ax.fill_between(
+                    rows["t"], m - q * s, m + q * s, color=color, alpha=alpha, lw=0, label=lab
+                )
+                lows.append(np.nanmin(m - q * s))
+                highs.append(np.nanmax(m + q * s))
+            ax.plot(rows["t"], m, color=color, lw=1.4, label="hybrid mean")
+            ax.plot(
+                nominal["t"],
+                nominal[f"{state}_mean"],
+                color="0.45",
+                ls="--",
+                lw=1.1,
+                label="nominal (Monod)",
+            )
+            ax.plot(
+                plant["t"], plant[f"{state}_mean"], color="k", lw=1.8, label="true plant (Contois)"
+            )
+            cov = entry["systems"][name][state]
+            where = "outside the data" if entry["outside_data"] else "inside the data"
+            ax.set_title(
+                f"{model_labels.get(kind, kind)}, F = {F:g} {F_unit} ({where})\n"
+                f"coverage {cov['coverage']:.0%} → {cov['coverage_caution']:.0%} with caution",
+                fontsize=8,
+            )
+            if r == len(keys) - 1:
+                ax.set_xlabel(f"time [{time_unit}]")
+            if c == 0:
+                ax.set_ylabel(ylabel)
+        for c in range(len(models)):
+            axes[r][c].set_ylim(min(lows), max(highs))
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    fig.suptitle(
+        f"Open-loop predictive distributions of {state} (stochastic-MPC propagation), "
+        f"steps from the steady state",
+        fontsize=10,
+    )
+    return fig
+
+
+def step_targets_figure(
+    targets: Mapping[str, Mapping],
+    models: Sequence[str],
+    model_labels: Mapping[str, str],
+    F_range: Sequence[float],
+    state: str,
+    units: str,
+    level: float,
+    F_unit: str = "L/d",
+) -> Figure:
+    """Open-loop RMSE and band coverage of ``state`` against the step target F."""
+    import numpy as np
+
+    fig, (ax_e, ax_c) = styled_figure(1, 2, figsize=(9.0, 3.6))
+    keys = list(targets)
+    F = np.array([targets[k]["F"] for k in keys])
+    ax_e.plot(
+        F,
+        [targets[k]["systems"]["nominal"][state]["rmse"] for k in keys],
+        "o--",
+        color="0.45",
+        label="nominal (Monod)",
+    )
+    for c, kind in enumerate(models):
+        name = f"nominal+{kind}"
+        label = model_labels.get(kind, kind)
+        ax_e.plot(
+            F,
+            [targets[k]["systems"][name][state]["rmse"] for k in keys],
+            "o-",
+            color=f"C{c}",
+            label=f"nominal + {label}",
+        )
+        ax_c.plot(
+            F,
+            [targets[k]["systems"][name][state]["coverage"] for k in keys],
+            "o-",
+            color=f"C{c}",
+            label=f"{label}, without caution",
+        )
+        ax_c.plot(
+            F,
+            [targets[k]["systems"][name][state]["coverage_caution"] for k in keys],
+            "s--",
+            color=f"C{c}",
+            label=f"{label}, with caution",
+        )
+    for ax in (ax_e, ax_c):
+        ax.axvspan(
+            F_range[0],
+            F_range[1],
+            color="0.85",
+            zorder=0,
+            label="steady-state F of the training data",
+        )
+        ax.set_xlabel(f"step target F [{F_unit}]")
+        ax.set_xlim(min(F.min(), F_range[0]) - 0.05, max(F.max(), F_range[1]) + 0.05)
+    ax_e.set_ylabel(f"open-loop RMSE of {state} [{units}]")
+    ax_c.set_ylabel(f"coverage of the plant's {state} by the {level:.0%} band")
+    ax_c.axhline(0.9, color="k", ls=":", lw=1)
+    ax_c.set_ylim(-0.03, 1.05)
+    ax_e.legend(fontsize=7)
+    ax_c.legend(fontsize=7, loc="lower left")
+    fig.suptitle("Open-loop steps inside and outside the training data", fontsize=10)
     return fig

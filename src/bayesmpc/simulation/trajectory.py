@@ -108,7 +108,7 @@ class Trajectory:
         """Load a trajectory written by :meth:`save`."""
         from bayesmpc.io import load_artifact
 
-        meta, arrays = load_artifact(path, "trajectory")
+        meta, arrays = load_artifact(path, "trajectory", finite=False)
         return cls(
             **{k: arrays[k] for k in _ARRAYS},
             **{k: arrays[k] for k in _DIAGNOSTICS if k in arrays},

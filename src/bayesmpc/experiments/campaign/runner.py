@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from bayesmpc.errors import ComputationError
 from bayesmpc.experiments.campaign.constants import (
     CAMPAIGN_DIR,
     CONFIDENCE,
@@ -53,7 +54,7 @@ CLI_HELP = (
 )
 
 
-class CampaignIncompleteError(RuntimeError):
+class CampaignIncompleteError(ComputationError):
     """Some runs could not be completed; the finished ones are recorded (rerun to resume)."""
 
 
@@ -222,6 +223,14 @@ def run_campaign(
             f"(first: {key}: {why}); the other {len(plan.wanted) - len(errors)} are in "
             f"{plan.runs_path}; rerun the same command to retry the missing ones"
         )
+    for c in plan.controllers:
+        results = [done[run_key(c, i)]["result"] for i in range(runs)]
+        n_steps = sum(int(r.get("n_steps", 0)) for r in results)
+        if n_steps and sum(int(r.get("failures", 0)) for r in results) >= n_steps:
+            raise ComputationError(
+                f"every one of the {n_steps} MPC solves of controller {c!r} in {runs} runs "
+                f"failed; the runs are in {plan.runs_path}, no {plan.summary_path.name} was written"
+            )
     summary = {
         "kind": "campaign",
         "created": datetime.now(UTC).isoformat(),
