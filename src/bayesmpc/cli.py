@@ -105,6 +105,24 @@ def _controllers() -> tuple[str, ...]:
     return CONTROLLERS
 
 
+def _add_cluster_arguments(p: argparse.ArgumentParser) -> None:
+    """``--scheduler``, ``--workers`` and ``--quiet`` of the commands that run campaigns."""
+    p.add_argument(
+        "--scheduler",
+        type=_scheduler,
+        default=None,
+        help="address of an existing Dask scheduler, e.g. tcp://host:8786 "
+        "(default: start a LocalCluster)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=2,
+        help="LocalCluster worker processes (default 2)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
 def _stochastic_controllers() -> tuple[str, ...]:
     return tuple(c for c in _controllers() if c.startswith("smpc-"))
 
@@ -442,20 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="comma-separated (default: the closed-loop settings' controllers)",
     )
-    p.add_argument(
-        "--scheduler",
-        type=_scheduler,
-        default=None,
-        help="address of an existing Dask scheduler, e.g. tcp://host:8786 "
-        "(default: start a LocalCluster)",
-    )
-    p.add_argument(
-        "--workers",
-        type=_int_at_least(1),
-        default=2,
-        help="LocalCluster worker processes (default 2)",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_cluster_arguments(p)
     p.add_argument(
         "--seed",
         type=_int_at_least(0),
@@ -487,19 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=("smpc-gp", "smpc-bnn"),
         help="comma-separated stochastic MPCs (default smpc-gp,smpc-bnn)",
     )
-    p.add_argument(
-        "--scheduler",
-        type=_scheduler,
-        default=None,
-        help="address of an existing Dask scheduler (default: start a LocalCluster)",
-    )
-    p.add_argument(
-        "--workers",
-        type=_int_at_least(1),
-        default=2,
-        help="LocalCluster worker processes (default 2)",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_cluster_arguments(p)
     p.add_argument(
         "--config",
         type=_existing_file,
