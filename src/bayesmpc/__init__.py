@@ -3,8 +3,66 @@
 A known nominal model plus a learned mismatch model with uncertainty (Gaussian process
 or Bayesian neural network by probabilistic backpropagation), inside a stochastic MPC
 that propagates that uncertainty and tightens chance constraints.
+
+The names in ``__all__`` are the pieces a user composes; they are imported on first
+use (``import bayesmpc`` stays cheap):
+
+>>> import bayesmpc
+>>> "MPC" in bayesmpc.__all__
+True
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = ["__version__"]
+_EXPORTS: dict[str, str] = {
+    # systems
+    "System": "bayesmpc.systems.base",
+    "discretize": "bayesmpc.systems.base",
+    "reference_integrator": "bayesmpc.systems.base",
+    # learned mismatch models
+    "ExactGP": "bayesmpc.learning.gp",
+    "SparseGP": "bayesmpc.learning.sparse_gp",
+    "PBPNetwork": "bayesmpc.learning.pbp",
+    "IndependentOutputs": "bayesmpc.learning.multi_output",
+    # disturbance models
+    "DisturbanceModel": "bayesmpc.disturbances.base",
+    "Forecast": "bayesmpc.disturbances.base",
+    "ConstantForecast": "bayesmpc.disturbances.base",
+    "KnownFuture": "bayesmpc.disturbances.base",
+    "GaussianProcessForecast": "bayesmpc.disturbances.gp_forecast",
+    "TimeKernel": "bayesmpc.disturbances.gp_forecast",
+    # control
+    "HybridModel": "bayesmpc.control.hybrid",
+    "state_features": "bayesmpc.control.hybrid",
+    "CovariancePropagation": "bayesmpc.control.propagation",
+    "TrackingOCP": "bayesmpc.control.ocp",
+    "MPC": "bayesmpc.control.mpc",
+    "lqr_gain": "bayesmpc.control.feedback",
+    "linearize": "bayesmpc.control.feedback",
+    # simulation and evaluation
+    "simulate": "bayesmpc.simulation.closed_loop",
+    "Trajectory": "bayesmpc.simulation.trajectory",
+    "classify_violations": "bayesmpc.simulation.diagnosis",
+    "LeastViolationPlanner": "bayesmpc.simulation.oracle",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    """Import an exported name on first use (PEP 562)."""
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'bayesmpc' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
