@@ -12,6 +12,7 @@ structure-exploiting solvers (fatrop) can detect the stages.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -21,6 +22,14 @@ from scipy.stats import norm
 from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.control.propagation import CovariancePropagation, sym_from_vech
 from bayesmpc.validation import check_int, check_nonnegative
+
+
+@functools.lru_cache(maxsize=64)
+def _quantiles(p: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """``(Φ⁻¹(p), Φ⁻¹(1 − (1 − p)/2))``, computed once per probability vector."""
+    arr = np.array(p)
+    return norm.ppf(arr), norm.ppf(1 - (1 - arr) / 2)
+
 
 EDGE_ALLOCATIONS = ("split", "per-edge")
 """How a two-sided chance constraint ``P(lo ≤ x ≤ hi) ≥ p`` shares its risk ``1 − p``
@@ -138,10 +147,13 @@ class TrackingOCP:
         ``"per-edge"`` every edge gets ``1 − p`` (``P(inside) ≥ 2p − 1`` if both bind).
         """
         p = self.chance_probability if probability is None else np.asarray(probability, float)
-        one = norm.ppf(p)
+        one, two = _quantiles(tuple(np.atleast_1d(p).tolist()))
+        if np.ndim(p) == 0:
+            one, two = one[0], two[0]
         if self.edge_allocation == "per-edge":
-            return self.backoff_multiplier * np.broadcast_to(one, np.shape(two_sided) or p.shape)
-        two = norm.ppf(1 - (1 - p) / 2)
+            return self.backoff_multiplier * np.broadcast_to(
+                one, np.shape(two_sided) or np.shape(p)
+            )
         return self.backoff_multiplier * np.where(two_sided, two, one)
 
     @property

@@ -118,6 +118,9 @@ class GaussianProcessForecast:
         self.stride = check_int("stride", stride, minimum=1)
         self._t: deque[float] = deque(maxlen=self.window)
         self._y: deque[np.ndarray] = deque(maxlen=self.window)
+        # (channel, relative history times, relative forecast times) -> (gain, covariance):
+        # with regular sampling these repeat every step, so a forecast is a product
+        self._gains: dict[tuple[int, bytes, bytes], tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def n_params(self) -> int:
@@ -154,10 +157,33 @@ class GaussianProcessForecast:
         mean = np.zeros((n, q))
         cov = np.zeros((n * q, n * q))
         for j, kernel in enumerate(self.kernels):
-            m, c = conditional(kernel, t_h, y_h[:, j] if len(t_h) else y_h, times)
-            mean[:, j] = m
+            if len(t_h) == 0:
+                mean[:, j], cov[j::q, j::q] = conditional(kernel, t_h, y_h, times)
+                continue
+            gain, c = self._gain(j, t_h, times)
+            mean[:, j] = kernel.mean + gain @ (y_h[:, j] - kernel.mean)
             cov[j::q, j::q] = c
         return Forecast(mean, cov)
+
+    def _gain(self, j: int, t_h: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``K_*h (K_hh + r I)⁻¹`` and the conditional covariance, cached by relative times."""
+        origin = t_h[-1]
+        key = (j, np.round(t_h - origin, 9).tobytes(), np.round(times - origin, 9).tobytes())
+        cached = self._gains.get(key)
+        if cached is not None:
+            return cached
+        kernel = self.kernels[j]
+        K = kernel(t_h, t_h) + kernel.noise * np.eye(len(t_h))
+        Ks = kernel(t_h, times)
+        L = np.linalg.cholesky(K)
+        V = solve_triangular(L, Ks, lower=True)
+        gain = solve_triangular(L, V, lower=True, trans="T").T
+        cov = kernel(times, times) - V.T @ V
+        value = (gain, 0.5 * (cov + cov.T))
+        if len(self._gains) >= 16:
+            self._gains.pop(next(iter(self._gains)))
+        self._gains[key] = value
+        return value
 
     @staticmethod
     def fit(
