@@ -66,3 +66,23 @@ def test_bad_simulation_args():
         simulate(plant_step(s), nominal_mpc(s, 5), np.zeros(2), 3, s.dt, noise=np.zeros((2, 2)))
     with pytest.raises(ValueError, match="dt"):
         simulate(plant_step(s), nominal_mpc(s, 5), np.zeros(2), 3, 0.0)
+
+
+def test_plan_diagnostics_are_recorded_and_round_trip(traj, tmp_path):
+    # the nominal MPC reports its planned next state and slack, but no propagated std
+    assert np.all(np.isfinite(traj.predicted_next)) and np.all(np.isnan(traj.predicted_next_std))
+    assert np.all(np.isfinite(traj.slack_next[np.isfinite(traj.slack_next)]))
+    traj.save(tmp_path / "t")
+    back = Trajectory.load(tmp_path / "t")
+    np.testing.assert_array_equal(back.predicted_next, traj.predicted_next)
+    np.testing.assert_array_equal(back.slack_next, traj.slack_next)
+    with pytest.raises(ValueError, match="predicted_next must have shape"):
+        Trajectory(
+            **{k: getattr(traj, k) for k in ("t", "x", "u", "p", "solve_time_s", "success")},
+            iterations=traj.iterations,
+            slack_max=traj.slack_max,
+            state_names=traj.state_names,
+            input_names=traj.input_names,
+            param_names=traj.param_names,
+            predicted_next=np.zeros((3, 2)),
+        )
