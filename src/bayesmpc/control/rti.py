@@ -41,8 +41,11 @@ import numpy as np
 QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "piqp", "qpoases", "proxqp", "highs")
 """QP plugins the real-time iteration can use (all shipped with CasADi)."""
 
-DEFAULT_QP_SOLVER = "hpipm"
-"""Chosen from benchmarks/bench_smpc.py (see docs/architecture.md, "Real-time iteration")."""
+DEFAULT_QP_SOLVER = "piqp"
+"""The fastest reliable QP plugin on the case study (benchmarks/results/rti.json): PIQP
+(sparse proximal interior point) took about half the CPU time of HPIPM through CasADi's
+interface, with no fallback; OSQP and DAQP fell back to IPOPT on 18 and 65 of 400 steps,
+qpOASES and qrqp were slower (see docs/architecture.md, "Real-time iteration")."""
 
 _QUIET: dict[str, dict[str, Any]] = {
     # HPIPM's CasADi interface turns infinite bounds into finite ones (``inf``); 1e8
