@@ -108,7 +108,12 @@ def _profile_step(controller, name, wwtp, cl) -> dict[str, float]:
 
 
 def rti_suite(
-    run: Path, days: float, runs: int, solvers: tuple[str, ...], out: Path | None = None
+    run: Path,
+    days: float,
+    runs: int,
+    solvers: tuple[str, ...],
+    out: Path | None = None,
+    profile: bool = True,
 ) -> None:
     """IPOPT against the real-time iteration (see the module doc); writes rti.json."""
     wwtp = WWTPSettings()
@@ -195,7 +200,7 @@ def rti_suite(
                 f"{row['cost_ratio_vs_ipopt_max'] or float('nan'):.5f}) build {build_s:4.1f} s",
                 flush=True,
             )
-            if (solver in ("ipopt", "rti") or solver == solvers[1]) and runs == 1:
+            if profile and (solver in ("ipopt", "rti") or solver == solvers[1]) and runs == 1:
                 cl1 = ClosedLoopSettings(days=days, solver=solver)
                 profiles[f"{name}/{solver}"] = _profile_step(
                     build_controller(name, models, wwtp, cl1), name, wwtp, cl1
@@ -233,9 +238,11 @@ def main() -> None:
         help="solvers of the rti suite, comma-separated (ipopt first: the cost reference)",
     )
     parser.add_argument("--out", type=Path, default=None, help="rti suite's JSON file")
+    parser.add_argument("--no-profile", action="store_true", help="rti suite: skip profiles")
     args = parser.parse_args()
     if args.suite in ("all", "rti"):
-        rti_suite(args.run, args.steps_days, args.runs, tuple(args.solvers.split(",")), args.out)
+        solvers = tuple(args.solvers.split(","))
+        rti_suite(args.run, args.steps_days, args.runs, solvers, args.out, not args.no_profile)
     if args.suite in ("all", "formulations"):
         formulations_suite(args.run, args.steps_days)
 

@@ -75,9 +75,9 @@ class ClosedLoopSettings(Settings):
         "chance-constraint tightening: zero-order (back-offs along the last plan) or full",
     )
     solver: str = setting(
-        "ipopt",
-        "MPC solver: ipopt, or rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP "
-        "step per MPC step, IPOPT on its failed or poor steps)",
+        "rti",
+        "MPC solver: rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP step per MPC "
+        "step, a few in strong transients, IPOPT on its failed or poor steps) or ipopt",
     )
 
     def validate(self) -> None:
