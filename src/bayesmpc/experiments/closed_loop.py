@@ -162,9 +162,9 @@ class ClosedLoopSettings(Settings):
         False, "inflate the learned variance away from the training inputs (learning/support.py)"
     )
     solver: str = setting(
-        "ipopt",
-        "MPC solver: ipopt, or rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP "
-        "step per MPC step, IPOPT on its failed or poor steps)",
+        "rti",
+        "MPC solver: rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP step per MPC "
+        "step, a few in strong transients, IPOPT on its failed or poor steps) or ipopt",
     )
 
     def validate(self) -> None:
