@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from bayesmpc.experiments.evaluate import evaluate_run, load_models
-from bayesmpc.io import write_json
+from bayesmpc.io import read_json, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -27,15 +27,25 @@ FIGURES = ("step_targets", "step_bands_X", "step_bands_S", "std_heatmaps", "std_
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True, help="trained run directory")
+    parser.add_argument(
+        "--no-evaluate",
+        action="store_true",
+        help="read the run's metrics.json (written by `bayesmpc evaluate --run DIR`) instead",
+    )
     args = parser.parse_args()
     tic = time.perf_counter()
-    metrics = evaluate_run(args.run)
+    metrics = read_json(args.run / "metrics.json") if args.no_evaluate else evaluate_run(args.run)
     seconds = time.perf_counter() - tic
     models = load_models(args.run)
     write_json(
         RESULTS / "trust.json",
         {
-            "command": "python benchmarks/trust_eval.py --run DIR",
+            "command": "python benchmarks/trust_eval.py --run DIR"
+            + (
+                " --no-evaluate (metrics.json of `bayesmpc evaluate --run DIR`)"
+                if args.no_evaluate
+                else ""
+            ),
             "machine": platform.machine(),
             "evaluate_seconds": seconds,
             "random_split": {k: metrics["standardized"][k] for k in metrics["meta"]["models"]},
