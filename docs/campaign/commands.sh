@@ -9,11 +9,11 @@ cd "$(dirname "$0")/../.."
 bayesmpc calibrate --run "$RUN" --config docs/campaign/calibration.toml --quiet
 
 # 2. evaluation on seed 2 (disjoint from the calibration seed), calibrated gamma
-bayesmpc campaign --run "$RUN" --runs 200 --seed 2 --quiet --name evaluation \
+bayesmpc campaign --run "$RUN" --runs 200 --seed 2 --quiet --name evaluation --config docs/campaign/ipopt.toml \
   --controllers smpc-gp,smpc-bnn,hybrid-gp,clairvoyant
 
 # 3. ablation on seed 3, 50 runs, gamma = 1 (the Gaussian theory)
-bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name ablation/default \
+bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name ablation/default --config docs/campaign/ipopt.toml \
   --controllers smpc-gp,smpc-bnn,hybrid-gp,clairvoyant
 for cfg in docs/campaign/ablation/*.toml; do
   name=$(basename "$cfg" .toml)
@@ -28,3 +28,8 @@ for f in "$RUN"/ablation/*.json; do
   name=$(basename "$f" .json)
   python benchmarks/export_campaign.py --run "$RUN" --name "ablation/$name" --out "docs/campaign/data/ablation-$name"
 done
+
+# 5. the ablation baseline with the real-time-iteration solver (the closed-loop default since)
+bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name ablation/rti \
+  --controllers smpc-gp,smpc-bnn --config docs/campaign/ablation-rti.toml
+python benchmarks/export_campaign.py --run "$RUN" --name ablation/rti --out docs/campaign/data/ablation-rti
