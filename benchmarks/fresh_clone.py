@@ -1,0 +1,72 @@
+"""Time the README's two commands on a fresh clone, as a newcomer runs them.
+
+Clones the committed HEAD of this repository into a temporary folder, then runs, each in
+its own fresh venv: (1) ``pip install -e . && bayesmpc reproduce --out runs/default`` and
+(2) ``pip install -e '.[test]' && python -m pytest -q``, one after the other. Records the
+wall times, exit codes, the per-stage seconds of ``results.json`` and pytest's summary
+line in ``benchmarks/results/fresh_clone.json``. Run:
+
+    python benchmarks/fresh_clone.py
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def _timed(cmd: str, cwd: Path) -> tuple[int, float, str]:
+    tic = time.perf_counter()
+    proc = subprocess.run(["bash", "-c", cmd], cwd=cwd, capture_output=True, text=True, check=False)
+    return proc.returncode, time.perf_counter() - tic, proc.stdout + proc.stderr
+
+
+def main() -> int:
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    out: dict = {"command": "python benchmarks/fresh_clone.py", "commit": head}
+    with tempfile.TemporaryDirectory(prefix="bayesmpc-fresh-") as tmp:
+        for key, install, run in (
+            ("main_job", "pip install -q -e .", "bayesmpc reproduce --out runs/default --quiet"),
+            ("tests", "pip install -q -e '.[test]'", "python -m pytest -q -p no:cacheprovider"),
+        ):
+            clone = Path(tmp) / key
+            subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
+            venv = "python3 -m venv .venv && . .venv/bin/activate"
+            rc_i, t_i, log_i = _timed(f"{venv} && {install}", clone)
+            rc_r, t_r, log_r = _timed(f". .venv/bin/activate && {run}", clone)
+            entry = {
+                "install_s": t_i,
+                "run_s": t_r,
+                "total_s": t_i + t_r,
+                "exit_code": rc_r if rc_i == 0 else rc_i,
+                "tail": (log_i + log_r).strip().splitlines()[-3:],
+            }
+            results = clone / "runs" / "default" / "results.json"
+            if results.is_file():
+                stages = json.loads(results.read_text()).get("stages", {})
+                entry["stage_seconds"] = {
+                    k: v.get("seconds") for k, v in stages.items() if isinstance(v, dict)
+                }
+            out[key] = entry
+            print(f"{key}: exit {entry['exit_code']}, install {t_i:.0f} s, run {t_r:.0f} s")
+    out["machine"] = platform.platform()
+    out["load_average_at_end"] = os.getloadavg()
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "fresh_clone.json").write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {RESULTS / 'fresh_clone.json'}")
+    return 0 if all(out[k]["exit_code"] == 0 for k in ("main_job", "tests")) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
