@@ -2,7 +2,8 @@
 
 Clones the committed HEAD of this repository into a temporary folder, then runs, each in
 its own fresh venv: (1) ``pip install -e . && bayesmpc reproduce --out runs/default`` and
-(2) ``pip install -e '.[test]' && python -m pytest -q``, one after the other. Records the
+(2) ``pip install -e '.[test]' && python -m pytest -q``, one after the other, each with an
+empty cache folder (``XDG_CACHE_HOME``), as on a new machine. Records the
 wall times, exit codes, the per-stage seconds of ``results.json`` and pytest's summary
 line in ``benchmarks/results/fresh_clone.json``. Run:
 
@@ -42,9 +43,13 @@ def main() -> int:
         ):
             clone = Path(tmp) / key
             subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
+            # a newcomer's machine: no compiled-code cache, no temporary folders
+            env = {**os.environ, "XDG_CACHE_HOME": str(Path(tmp) / f"{key}-cache")}
+            env.pop("BAYESMPC_CACHE_DIR", None)
+            env.pop("BAYESMPC_TMP", None)
             venv = "python3 -m venv .venv && . .venv/bin/activate"
-            rc_i, t_i, log_i = _timed(f"{venv} && {install}", clone)
-            rc_r, t_r, log_r = _timed(f". .venv/bin/activate && {run}", clone)
+            rc_i, t_i, log_i = _timed(f"{venv} && {install}", clone, env)
+            rc_r, t_r, log_r = _timed(f". .venv/bin/activate && {run}", clone, env)
             entry = {
                 "install_s": t_i,
                 "run_s": t_r,

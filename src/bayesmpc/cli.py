@@ -32,6 +32,7 @@ from bayesmpc.errors import (
 )
 from bayesmpc.experiments.calibration import CLI_HELP as CALIBRATE_HELP
 from bayesmpc.interrupt import handling_signals
+from bayesmpc.interrupt import requested as requested_interrupt
 
 Handler = Callable[[argparse.Namespace], int]
 MODEL_KINDS = ("gp", "sparse-gp", "bnn")
@@ -640,7 +641,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     prefix = f"bayesmpc {args.command}: error:"
     try:
         with _scoped_tempdir(), handling_signals():
-            return int(args.handler(args))
+            try:
+                return int(args.handler(args))
+            except Exception as exc:
+                # a signal can surface as another error, e.g. a CVODES right-hand side
+                # that failed with KeyboardInterrupt inside CasADi: it is still a Ctrl-C
+                if requested_interrupt() is not None:
+                    raise KeyboardInterrupt(requested_interrupt()) from exc
+                raise
     except KeyboardInterrupt:
         if debug:
             traceback.print_exc()
