@@ -25,9 +25,11 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def _timed(cmd: str, cwd: Path) -> tuple[int, float, str]:
+def _timed(cmd: str, cwd: Path, env: dict[str, str]) -> tuple[int, float, str]:
     tic = time.perf_counter()
-    proc = subprocess.run(["bash", "-c", cmd], cwd=cwd, capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        ["bash", "-c", cmd], cwd=cwd, capture_output=True, text=True, check=False, env=env
+    )
     return proc.returncode, time.perf_counter() - tic, proc.stdout + proc.stderr
 
 
