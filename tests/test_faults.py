@@ -842,10 +842,18 @@ def test_fault_signal_during_generate_data(run: Path, signame: str, tmp_path: Pa
 
     before = snapshot(run)
     env = {**os.environ, "BAYESMPC_TMP": str(tmp_path / "tmp")}
+
+    def default_signals() -> None:
+        # a test run started in the background (``cmd &`` in a script) ignores SIGINT, and
+        # the child would inherit that; a user's terminal delivers it
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
     proc = subprocess.Popen(
         [sys.executable, "-m", "bayesmpc.cli", "generate-data", "--out", str(run), "--quiet"],
         stderr=subprocess.PIPE,
         env=env,
+        preexec_fn=default_signals,
     )
     try:
         lock = run / LOCK_NAME
