@@ -129,12 +129,12 @@ def _stochastic_controllers() -> tuple[str, ...]:
 
 
 def _campaign_name(value: str) -> str:
-    parts = Path(value).parts
-    if not parts or Path(value).is_absolute() or ".." in parts:
-        raise argparse.ArgumentTypeError(
-            f"must be a relative path inside the run directory, got {value!r}"
-        )
-    return value
+    from bayesmpc.experiments.campaign.runner import check_campaign_name
+
+    try:
+        return check_campaign_name(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("name ")) from exc
 
 
 def _scheduler(value: str) -> str:

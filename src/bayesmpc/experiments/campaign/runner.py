@@ -160,7 +160,7 @@ def _plan(
     name: str = CAMPAIGN_DIR,
 ) -> _Plan:
     run_dir = _validate(run_dir, runs, workers, seed, scheduler)
-    _check_name(name)
+    check_campaign_name(name)
     config = config if config is not None else CaseStudyConfig()
     if not isinstance(config, CaseStudyConfig):
         raise TypeError(f"config must be a CaseStudyConfig, got {type(config).__name__}")
@@ -176,12 +176,14 @@ def _plan(
     )
 
 
-def _check_name(name: str) -> None:
+def check_campaign_name(name: str) -> str:
+    """``name`` if it is a relative path inside the run directory, else ``ValueError``."""
     parts = Path(name).parts if isinstance(name, str) else ()
     if not parts or Path(name).is_absolute() or ".." in parts:
         raise ValueError(
             f"name must be a relative path inside the run directory (e.g. 'campaign'), got {name!r}"
         )
+    return name
 
 
 def run_campaign(
