@@ -760,7 +760,7 @@ def test_scheduler_probe_is_fast(monkeypatch) -> None:
     import time
 
     from bayesmpc.errors import SchedulerUnreachableError
-    from bayesmpc.experiments.campaign.engine import _probe_scheduler
+    from bayesmpc.montecarlo.engine import _probe_scheduler
 
     tic = time.perf_counter()
     with pytest.raises(SchedulerUnreachableError, match=r"127\.0\.0\.1"):

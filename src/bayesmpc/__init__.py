@@ -49,6 +49,14 @@ _EXPORTS: dict[str, str] = {
     "Trajectory": "bayesmpc.simulation.trajectory",
     "classify_violations": "bayesmpc.simulation.diagnosis",
     "LeastViolationPlanner": "bayesmpc.simulation.oracle",
+    # Monte Carlo on Dask
+    "run_monte_carlo": "bayesmpc.montecarlo.engine",
+    "MonteCarloRun": "bayesmpc.montecarlo.engine",
+    "MonteCarloIncompleteError": "bayesmpc.montecarlo.engine",
+    "read_runs": "bayesmpc.montecarlo.runlog",
+    "clopper_pearson_interval": "bayesmpc.montecarlo.intervals",
+    "wilson_interval": "bayesmpc.montecarlo.intervals",
+    "run_bootstrap_interval": "bayesmpc.montecarlo.intervals",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -464,7 +464,7 @@ def test_real_closed_loop_episode_in_a_campaign(run_dir, tmp_path, cluster):
 
 
 def test_run_bootstrap_interval():
-    from bayesmpc.experiments.campaign.intervals import run_bootstrap_interval
+    from bayesmpc.montecarlo.intervals import run_bootstrap_interval
 
     assert run_bootstrap_interval([2, 2, 2], [100, 100, 100]) == (0.02, 0.02)  # no spread
     lo, hi = run_bootstrap_interval([0] * 9 + [50], [100] * 10)  # one bad run of ten

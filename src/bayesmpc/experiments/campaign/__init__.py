@@ -6,20 +6,19 @@ every controller shares the noise and influent realization derived from
 on a :class:`distributed.LocalCluster` of ``workers`` processes, or on an existing
 cluster given by its scheduler address; the code path after connecting is the same.
 
+The cluster, retries, the run log ``run_dir/campaign/runs.jsonl`` (append-only,
+resumable) and the intervals are the generic Monte Carlo engine's
+(:mod:`bayesmpc.montecarlo`); this package adds what a campaign of the case study is.
 The modules, one concept each:
 
 ``payload``
     Transport and reuse: the model files by value and the per-worker caches.
-``runlog``
-    Nothing is lost: the append-only ``run_dir/campaign/runs.jsonl`` and the
-    campaign fingerprint that decides which records a rerun reuses.
-``intervals``
-    Wilson score and Clopper–Pearson intervals of binomial proportions.
 ``summary``
     Aggregation: the per-controller results of ``run_dir/campaign.json``, the text
     table and the figure.
 ``engine``
-    The Dask side: the cluster, task submission and retries, the episode adapters.
+    The campaign's tasks on the generic engine: the default episode, the task
+    adapter, the task key and the campaign fingerprint.
 ``runner``
     :func:`run_campaign` (validation, planning, resume) and the ``bayesmpc campaign``
     command.
@@ -37,17 +36,11 @@ from bayesmpc.experiments.campaign.constants import (
     EpisodeFn,
 )
 from bayesmpc.experiments.campaign.engine import (
-    MAX_ROUNDS,
-    TASK_RETRIES,
-    WORKER_ENV,
+    CampaignParams,
+    campaign_fingerprint,
+    campaign_task,
     closed_loop_episode,
-    open_client,
-    run_task,
-)
-from bayesmpc.experiments.campaign.intervals import (
-    clopper_pearson_interval,
-    proportion,
-    wilson_interval,
+    run_key,
 )
 from bayesmpc.experiments.campaign.payload import (
     ModelPayload,
@@ -56,13 +49,6 @@ from bayesmpc.experiments.campaign.payload import (
     read_model_files,
     worker_config,
     worker_models,
-)
-from bayesmpc.experiments.campaign.runlog import (
-    RunLog,
-    campaign_fingerprint,
-    finished_runs,
-    read_runs,
-    run_key,
 )
 from bayesmpc.experiments.campaign.runner import (
     CLI_HELP,
@@ -76,6 +62,19 @@ from bayesmpc.experiments.campaign.summary import (
     format_summary,
     summarize_controller,
 )
+from bayesmpc.montecarlo import (
+    MAX_ROUNDS,
+    TASK_RETRIES,
+    WORKER_ENV,
+    RunLog,
+    clopper_pearson_interval,
+    finished_runs,
+    open_client,
+    proportion,
+    read_runs,
+    run_task,
+    wilson_interval,
+)
 
 __all__ = [
     "CAMPAIGN_DIR",
@@ -88,11 +87,13 @@ __all__ = [
     "TASK_RETRIES",
     "WORKER_ENV",
     "CampaignIncompleteError",
+    "CampaignParams",
     "EpisodeFn",
     "ModelPayload",
     "RunLog",
     "cached_controller",
     "campaign_fingerprint",
+    "campaign_task",
     "cli_main",
     "clopper_pearson_interval",
     "closed_loop_episode",

@@ -1,11 +1,12 @@
-"""Constants shared by the campaign modules: the target, the file layout, the episode type."""
+"""Constants shared by the campaign modules: the confidence, the file layout, the episode type."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from typing import Any
 
-CONFIDENCE = 0.95
+from bayesmpc.montecarlo.intervals import CONFIDENCE as CONFIDENCE
+
 CAMPAIGN_DIR = "campaign"
 RUNS_FILE = "runs.jsonl"
 SUMMARY_FILE = "campaign.json"

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -25,18 +24,14 @@ from bayesmpc.experiments.campaign.constants import (
     EpisodeFn,
 )
 from bayesmpc.experiments.campaign.engine import (
+    CampaignParams,
     _closed_loop_settings,
-    _compute,
-    closed_loop_episode,
-)
-from bayesmpc.experiments.campaign.payload import ModelPayload, read_model_files
-from bayesmpc.experiments.campaign.runlog import (
-    _episode_name,
     campaign_fingerprint,
-    finished_runs,
-    read_runs,
+    campaign_task,
+    closed_loop_episode,
     run_key,
 )
+from bayesmpc.experiments.campaign.payload import ModelPayload, read_model_files
 from bayesmpc.experiments.campaign.summary import (
     INTERVALS_DOC,
     _write_figure,
@@ -45,6 +40,8 @@ from bayesmpc.experiments.campaign.summary import (
 )
 from bayesmpc.experiments.config import CaseStudyConfig
 from bayesmpc.io import write_json
+from bayesmpc.montecarlo.engine import MonteCarloIncompleteError, run_monte_carlo
+from bayesmpc.montecarlo.runlog import callable_name
 from bayesmpc.validation import check_int
 
 CLI_HELP = (
@@ -54,8 +51,8 @@ CLI_HELP = (
 )
 
 
-class CampaignIncompleteError(ComputationError):
-    """Some runs could not be completed; the finished ones are recorded (rerun to resume)."""
+CampaignIncompleteError = MonteCarloIncompleteError
+"""Some runs could not be completed; the finished ones are recorded (rerun to resume)."""
 
 
 # ---------------------------------------------------------------------- validation
@@ -212,19 +209,19 @@ def run_campaign(
     Raises :class:`CampaignIncompleteError` if some runs failed (the others are recorded).
     """
     plan = _plan(run_dir, runs, controllers, seed, workers, scheduler, config, episode_fn, name)
-    records = read_runs(plan.runs_path)
-    done = dict(finished_runs(records, seed, plan.fingerprint))
-    stale = sum(r.get("seed") == seed and r.get("fingerprint") != plan.fingerprint for r in records)
-    pending = [(c, i) for c, i in plan.wanted if run_key(c, i) not in done]
-    tic = time.perf_counter()
-    address, n_workers, errors = _compute(plan, pending, done, scheduler, workers, progress)
-    if errors:
-        key, why = next(iter(errors.items()))
-        raise CampaignIncompleteError(
-            f"{len(errors)} of {len(plan.wanted)} runs failed and were not recorded "
-            f"(first: {key}: {why}); the other {len(plan.wanted) - len(errors)} are in "
-            f"{plan.runs_path}; rerun the same command to retry the missing ones"
-        )
+    mc = run_monte_carlo(
+        campaign_task,
+        [{"controller": c, "run": i} for c, i in plan.wanted],
+        plan.runs_path,
+        seed=seed,
+        params=CampaignParams(plan.payload, plan.config_dict, plan.episode_fn),
+        workers=workers,
+        scheduler=scheduler,
+        fingerprint=plan.fingerprint,
+        progress=progress,
+        desc="campaign",
+    )
+    done = mc.records
     for c in plan.controllers:
         results = [done[run_key(c, i)]["result"] for i in range(runs)]
         n_steps = sum(int(r.get("n_steps", 0)) for r in results)
@@ -242,13 +239,13 @@ def run_campaign(
         "target_violation_rate": _closed_loop_settings(plan.config).target_rate,
         "confidence": CONFIDENCE,
         "intervals": INTERVALS_DOC,
-        "wall_time_s": time.perf_counter() - tic,
-        "computed_runs": len(pending),
-        "resumed_runs": len(plan.wanted) - len(pending),
-        "stale_records": stale,
-        "n_workers": n_workers,
-        "scheduler": address,
-        "episode": _episode_name(plan.episode_fn),
+        "wall_time_s": mc.wall_time_s,
+        "computed_runs": mc.computed,
+        "resumed_runs": mc.resumed,
+        "stale_records": mc.stale,
+        "n_workers": mc.n_workers,
+        "scheduler": mc.scheduler,
+        "episode": callable_name(plan.episode_fn),
         "fingerprint": plan.fingerprint,
         "models": plan.payload.kind_digests,
         "runs_file": f"{plan.name}/{RUNS_FILE}",

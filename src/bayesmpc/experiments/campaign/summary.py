@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 
 from bayesmpc.experiments.campaign.constants import CAMPAIGN_DIR
-from bayesmpc.experiments.campaign.intervals import proportion, run_bootstrap_interval
-from bayesmpc.experiments.campaign.runlog import run_key
+from bayesmpc.experiments.campaign.engine import run_key
 from bayesmpc.experiments.config import CaseStudyConfig
+from bayesmpc.montecarlo.intervals import proportion, run_bootstrap_interval
 from bayesmpc.simulation.diagnosis import calibration_summary, merge_counts
 
 DIAGNOSIS_KEYS = (

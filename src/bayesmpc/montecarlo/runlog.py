@@ -1,13 +1,12 @@
-"""The append-only store of finished runs: ``run_dir/campaign/runs.jsonl``.
+"""The append-only run log of a Monte Carlo run: one JSON line per finished task.
 
-The client appends every finished run at once to ``run_dir/campaign/runs.jsonl``
-(one JSON line per ``(controller, run)``, flushed and fsync'ed). A partial last line
-left by a crash is ignored (and cut off before the next append). A rerun of the same
-campaign (same seed, configuration, models and episode function: the
-*fingerprint*) skips finished runs; records are deduplicated by key on read and a
-finished key is never submitted again. Any change of the fingerprint (even in a
-configuration section the closed loop does not read) starts afresh: strict but
-safe; ``campaign.json`` counts the records not reused (``stale_records``).
+The client appends every finished task at once (one JSON line, flushed and fsync'ed), so
+a crash loses at most the line being written. A partial last line left by a crash is
+ignored on read and cut off before the next append. A rerun of the same run (same seed
+and *fingerprint*: the identity of the episode function and its parameters) skips the
+finished tasks; records are deduplicated by key on read, the first one winning, and a
+finished key is never submitted again. Records of another fingerprint stay in the file
+and are not reused (strict but safe).
 """
 
 from __future__ import annotations
@@ -16,11 +15,10 @@ import hashlib
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from bayesmpc.experiments.campaign.constants import EpisodeFn
 from bayesmpc.io import to_jsonable
 
 
@@ -36,15 +34,11 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
-def run_key(controller: str, run: int) -> str:
-    """The unique key of one closed loop of a campaign."""
-    return f"{controller}/{run}"
-
-
 def read_runs(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """Records of a runs file in file order; a partial last line (a crash) is ignored.
+    """Records of a run log in file order; a partial last line (a crash) is ignored.
 
-    A malformed line elsewhere is corruption and raises ``ValueError`` naming the line.
+    A missing file has no records. A malformed line elsewhere is corruption and raises
+    ``ValueError`` naming the file and the line.
     """
     path = Path(path)
     if not path.is_file():
@@ -104,7 +98,7 @@ class RunLog:
 def finished_runs(
     records: Sequence[Mapping[str, Any]], seed: int, fingerprint: str
 ) -> dict[str, Mapping[str, Any]]:
-    """Records of this campaign by key, the first of any duplicates winning."""
+    """Records of one run (``seed`` and ``fingerprint``) by key, the first of duplicates winning."""
     out: dict[str, Mapping[str, Any]] = {}
     for rec in records:
         if rec.get("seed") == seed and rec.get("fingerprint") == fingerprint:
@@ -112,19 +106,21 @@ def finished_runs(
     return out
 
 
-def _episode_name(fn: EpisodeFn) -> str:
-    """``module.qualname`` of an episode function (of the function inside a partial)."""
+def callable_name(fn: Callable[..., Any]) -> str:
+    """``module.qualname`` of a function (of the function inside a ``functools.partial``)."""
     fn = getattr(fn, "func", fn)
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', repr(fn))}"
 
 
-def campaign_fingerprint(
-    config_dict: Mapping[str, Any], models_digest: str, episode_fn: EpisodeFn
-) -> str:
-    """Identity of a campaign's inputs besides the seed: config, models, episode function."""
-    ident = _episode_name(episode_fn)  # its settings (partial arguments) are not included
-    text = json.dumps(
-        {"config": to_jsonable(config_dict), "models": models_digest, "episode": ident},
-        sort_keys=True,
-    )
+def fingerprint(**parts: Any) -> str:
+    """A short SHA-256 of JSON-ready ``parts`` (16 hex digits): the identity of a run's inputs.
+
+    Raises ``TypeError`` naming the part that is not JSON-ready.
+    """
+    for name, value in parts.items():
+        try:
+            json.dumps(to_jsonable(value), sort_keys=True)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{name} must be JSON-ready to be fingerprinted ({exc})") from exc
+    text = json.dumps(to_jsonable(parts), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -10,12 +10,23 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from bayesmpc.experiments.campaign.constants import CONFIDENCE
 from bayesmpc.validation import check_int
+
+CONFIDENCE = 0.95
+"""The confidence level of every interval unless told otherwise."""
 
 
 def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion ``k/n`` (no continuity correction)."""
+    """Wilson score interval of a binomial proportion ``k/n`` (no continuity correction).
+
+    ``k`` successes of ``n`` trials; ``confidence`` in (0, 1). Returns ``(low, high)``
+    as proportions (not per cent).
+
+    Example
+    -------
+    >>> [round(b, 4) for b in wilson_interval(100, 200)]
+    [0.4314, 0.5686]
+    """
     _check_counts(k, n)
     z = float(stats.norm.ppf(0.5 + confidence / 2))
     p = k / n
@@ -28,7 +39,18 @@ def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[flo
 
 
 def clopper_pearson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """Clopper–Pearson (exact, conservative) interval of ``k/n`` from Beta quantiles."""
+    """Clopper–Pearson (exact, conservative) interval of ``k/n`` from Beta quantiles.
+
+    ``k`` successes of ``n`` trials; ``confidence`` in (0, 1). Returns ``(low, high)``
+    as proportions; the interval covers the true proportion with at least
+    ``confidence`` whatever it is.
+
+    Example
+    -------
+    >>> low, high = clopper_pearson_interval(2000, 2000)
+    >>> round(low, 5), high
+    (0.99816, 1.0)
+    """
     _check_counts(k, n)
     alpha = 1 - confidence
     lo = 0.0 if k == 0 else float(stats.beta.ppf(alpha / 2, k, n - k + 1))
