@@ -23,6 +23,7 @@ _EXPORTS: dict[str, str] = {
     # systems
     "System": "bayesmpc.systems.base",
     "discretize": "bayesmpc.systems.base",
+    "discretize_linear": "bayesmpc.systems.base",
     "reference_integrator": "bayesmpc.systems.base",
     # learned mismatch models
     "ExactGP": "bayesmpc.learning.gp",

@@ -275,3 +275,22 @@ def test_rollout_function_equals_the_matrix_recursion():
         expected.append([S[0, 0], S[1, 0], S[1, 1]])
     got = prop.rollout_from_terms(A, var, np.array([0.5, 0.1, 0.2]))
     np.testing.assert_allclose(got, np.array(expected), rtol=1e-12)
+
+
+def test_known_model_propagates_noise_and_feedback_exactly():
+    A = np.array([[1.0, 0.1], [0.0, 0.9]])
+    Bu = np.array([[0.0], [0.1]])
+    Bw, sw = np.array([[0.0], [1.0]]), np.array([0.04])
+    K = np.array([[-2.0, -1.0]])
+    model = HybridModel.known(linear_model(A, Bu), Bw, sw)
+    S = np.array([[0.3, 0.1], [0.1, 0.2]])
+    x, u, p = np.array([1.0, -1.0]), np.array([0.5]), np.zeros(1)
+    got = np.array(model.propagation(K=K).function()(x, u, p, vech(ca.DM(S)))).ravel()
+    Acl = A + Bu @ K
+    want = np.array(vech(ca.DM(Acl @ S @ Acl.T + Bw @ np.diag(sw) @ Bw.T))).ravel()
+    np.testing.assert_allclose(got, want, atol=1e-14)
+    np.testing.assert_allclose(
+        np.array(model.mean_step()(x, u, p)).ravel(), A @ x + Bu @ u, atol=1e-14
+    )
+    with pytest.raises(ValueError, match="sigma_w must be 1 variances"):
+        HybridModel.known(linear_model(A, Bu), Bw, np.array([-1.0]))

@@ -53,6 +53,32 @@ class HybridModel:
         if self.feature_map.size1_in(0) != nx or self.feature_map.size1_in(1) != nu:
             raise ValueError("feature_map must take (x, u) of the nominal model's sizes")
 
+    @classmethod
+    def known(cls, nominal: ca.Function, B: np.ndarray, sigma_w: np.ndarray) -> HybridModel:
+        """A model with nothing learned: ``x⁺ = f(x, u, p) + B w``, ``w ~ N(0, diag σ_w)``.
+
+        For a known plant whose uncertainty is additive Gaussian noise (``B`` is nx × nw,
+        ``sigma_w`` the nw variances in the squared units of ``w``), so that
+        :meth:`propagation` gives the stochastic MPC its covariance recursion (exact for
+        a linear ``f``). Uncertain parameters ``p`` enter through a disturbance model.
+
+        Example
+        -------
+        >>> x, u, p = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("p", 0)
+        >>> f = ca.Function("f", [x, u, p], [ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * u)])
+        >>> model = HybridModel.known(f, B=np.array([[0.0], [1.0]]), sigma_w=np.array([1e-4]))
+        >>> model.n_mismatch
+        1
+        """
+        nx, nu = nominal.size1_in(0), nominal.size1_in(1)
+        B = np.atleast_2d(np.asarray(B, dtype=float))
+        nd = B.shape[1]
+        z = ca.SX.sym("z", nx)
+        nothing = ca.Function(
+            "nothing_learned", [z], [ca.SX.zeros(nd), ca.SX.zeros(nd)], ["z"], ["mean", "var"]
+        )
+        return cls(nominal, nothing, B, sigma_w, state_features(nx, nu))
+
     def mean_step(self) -> ca.Function:
         """``(x, u, p) -> f(x, u, p) + B μ_d(features(x, u))`` (the certainty-equivalent model)."""
         nx, nu, npar = (self.nominal.size1_in(i) for i in range(3))

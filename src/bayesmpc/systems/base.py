@@ -11,8 +11,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 
-from bayesmpc.validation import check_choice, check_int, check_positive
+from bayesmpc.validation import as_finite_array, check_choice, check_int, check_positive
 
 DISCRETIZATION_METHODS = ("rk4", "euler")
 REFERENCE_INTEGRATORS = ("cvodes", "idas", "rk", "collocation")
@@ -104,6 +105,64 @@ def discretize(system: System, dt: float, method: str = "rk4", substeps: int = 1
             xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return ca.Function(
         f"{system.name}_{method}", [x, u, p], [xk], ["x", "u", "p"], ["x_next"]
+    ).expand()
+
+
+def discretize_linear(
+    system: System,
+    dt: float,
+    x: np.ndarray | None = None,
+    u: np.ndarray | None = None,
+    p: np.ndarray | None = None,
+) -> ca.Function:
+    """Exact zero-order-hold discretization of the linearization of ``system`` at a point.
+
+    With ``A, B, E = ∂rhs/∂(x, u, p)`` and the drift ``c = rhs(x̄, ū, p̄)`` at the point
+    ``(x̄, ū, p̄)`` (zeros by default), the linearization with ``u`` and ``p`` held over
+    each interval of ``dt`` (system time units) is integrated exactly (one matrix
+    exponential of ``[[A, B, E, c], [0, 0, 0, 0]] dt``):
+
+        x⁺ = x̄ + A_d (x − x̄) + B_d (u − ū) + E_d (p − p̄) + c_d.
+
+    Returns the affine step ``F(x, u, p) -> x_next`` (an expanded SX function); its
+    Jacobians are ``A_d, B_d`` (:func:`bayesmpc.linearize`) and ``E_d``.
+
+    Example
+    -------
+    >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
+    >>> lag = System.from_expressions("lag", x, u, p, -x + u, ["x"], ["u"])
+    >>> step = discretize_linear(lag, 0.5)
+    >>> round(float(step(1.0, 0.0, [])), 6)  # exp(-0.5)
+    0.606531
+    """
+    from scipy.linalg import expm
+
+    dt = check_positive("dt", dt)
+    nx, nu, npar = system.nx, system.nu, system.np
+    point = [
+        np.zeros(n) if v is None else as_finite_array(name, v, shape=(n,))
+        for name, v, n in (("x", x, nx), ("u", u, nu), ("p", p, npar))
+    ]
+    xs, us, ps = system.symbols()
+    f = system.rhs(xs, us, ps)
+    jac = ca.Function(
+        "linearization", [xs, us, ps], [ca.jacobian(f, v) for v in (xs, us, ps)] + [f]
+    )
+    A, B, E, c = (np.array(m, dtype=float).reshape(nx, -1) for m in jac(*point))
+    n = nx + nu + npar + 1
+    M = np.zeros((n, n))
+    M[:nx] = np.hstack([A, B, E, c])
+    Phi = expm(M * dt)
+    Ad, Bd = Phi[:nx, :nx], Phi[:nx, nx : nx + nu]
+    Ed, cd = Phi[:nx, nx + nu : nx + nu + npar], Phi[:nx, -1]
+    x0, u0, p0 = (ca.DM(v) for v in point)
+    x_next = x0 + ca.DM(Ad) @ (xs - x0) + ca.DM(cd)
+    if nu:
+        x_next += ca.DM(Bd) @ (us - u0)
+    if npar:
+        x_next += ca.DM(Ed) @ (ps - p0)
+    return ca.Function(
+        f"{system.name}_zoh", [xs, us, ps], [x_next], ["x", "u", "p"], ["x_next"]
     ).expand()
 
 
