@@ -58,6 +58,9 @@ _EXPORTS: dict[str, str] = {
     "clopper_pearson_interval": "bayesmpc.montecarlo.intervals",
     "wilson_interval": "bayesmpc.montecarlo.intervals",
     "run_bootstrap_interval": "bayesmpc.montecarlo.intervals",
+    # artifacts
+    "write_json": "bayesmpc.io",
+    "read_json": "bayesmpc.io",
 }
 
 __all__ = ["__version__", *_EXPORTS]
