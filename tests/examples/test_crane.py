@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
 import crane
@@ -11,6 +10,7 @@ import pytest
 from scipy import stats
 
 import bayesmpc as bm
+from tests.api_usage import public_api_violations
 
 # The spec's continuous-time linearization at the origin, derived by hand from its
 # equations with m = 1, d_p = 10, M = 1, d_M = 1, l = 1, g = 9.81.
@@ -99,20 +99,6 @@ def test_cli_help_and_bad_flags(capsys):
         with pytest.raises(SystemExit) as info:
             crane.parse_args(argv)
         assert info.value.code == 2
-
-
-def public_api_violations(source: str) -> list[str]:
-    """Uses of bayesmpc other than ``import bayesmpc as bm`` and ``bm.<name in __all__>``."""
-    bad = []
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("bayesmpc"):
-            bad.append(f"from {node.module} import ...")
-        if isinstance(node, ast.Import):
-            bad += [a.name for a in node.names if a.name.startswith("bayesmpc.")]
-        is_bm = isinstance(node, ast.Attribute) and getattr(node.value, "id", None) == "bm"
-        if is_bm and node.attr not in bm.__all__:
-            bad.append(f"bm.{node.attr}")
-    return bad
 
 
 def test_the_example_uses_only_the_public_api():

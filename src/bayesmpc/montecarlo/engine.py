@@ -47,6 +47,13 @@ MAX_ROUNDS = 3
 
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
+COMM_TIMEOUTS = {
+    "distributed.comm.timeouts.tcp": "300s",
+    "distributed.comm.timeouts.connect": "120s",
+}
+"""Dask's defaults (30 s) drop the client's connection when a process of a busy machine
+does not answer for 30 s (seen under a load of 12 on 2 cores with ``nice``)."""
+
 RECORD_FIELDS = (
     "key",
     "seed",
@@ -124,6 +131,13 @@ def _probe_scheduler(address: str) -> None:
 @contextlib.contextmanager
 def open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
     """A ``distributed.Client`` and its label: the scheduler address, or ``"local"``."""
+    import dask
+
+    with dask.config.set(COMM_TIMEOUTS):
+        yield from _open_client(scheduler, workers)
+
+
+def _open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -207,7 +221,8 @@ def _execute(
     for round_ in range(MAX_ROUNDS):
         if not pending:
             break
-        params_future = client.scatter(params, broadcast=True, hash=False)
+        # a list of one: Dask would scatter a dict's values one by one, under their keys
+        params_future = client.scatter([params], broadcast=True, hash=False)[0]
         futures = {}
         for key, task in pending:
             fut = client.submit(
