@@ -116,7 +116,8 @@ def draw_wind(seed: int, run: int, steps: int, jitter: float) -> np.ndarray:
 def wind_forecast(steps: int, jitter: float) -> bm.GaussianProcessForecast:
     """The exact conditional of the future wind given its whole past (same kernel)."""
     kernel = bm.TimeKernel(variance=0.2**2, lengthscale=10 * TS, offset=0.02**2, noise=jitter)
-    return bm.GaussianProcessForecast([kernel], window=steps, stride=1)
+    # gains depend only on the step: all of them are kept for the next closed loop
+    return bm.GaussianProcessForecast([kernel], window=steps, stride=1, cache=steps + 1)
 
 
 class RecoveredWind:
@@ -374,6 +375,47 @@ def _stats(values: Sequence[float]) -> dict[str, float]:
     }
 
 
+def design_numbers(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """Why condition on the measured past: the spreads the two feedback designs must cover.
+
+    ``conditional``: the one-step standard deviations of the wind and of x(k+1) given the
+    past at k = ``switch`` (what the first stage of this design is tightened by).
+    ``indirect``: the largest standard deviation over the run of the error e = x − z of
+    an indirect-feedback design (nominal z never reset, unsaturated tube u = v + K e),
+    which is driven by the unconditional wind, and of the tube's input K e.
+    """
+    _, A, B, E = linear_crane()
+    steps, jitter, k = settings["steps"], settings["jitter"], settings["switch"]
+    K = bm.lqr_gain(A, B, np.ones(4), np.array([settings["feedback_R"]]))
+    forecast = wind_forecast(steps, jitter)
+    for i, w in enumerate(draw_wind(0, 0, k, jitter)):
+        forecast.observe(i * TS, np.array([w]))
+    var_w = float(forecast.forecast(np.array([k * TS])).cov[0, 0]) + jitter
+    # e_k = Σ_j Φ^(k-1-j) E w_j with Φ = A + B K: Cov(e_k) = G_k (K_w + jitter I) G_kᵀ
+    Phi, C = A + B @ K, wind_covariance(steps) + jitter * np.eye(steps)
+    G = np.zeros((4, steps))
+    std_e, std_u = np.zeros((steps, 4)), np.zeros(steps)
+    for j in range(steps):
+        G = Phi @ G
+        G[:, j : j + 1] += E
+        S = G @ C @ G.T
+        std_e[j], std_u[j] = np.sqrt(np.diag(S)), float(np.sqrt(K @ S @ K.T)[0, 0])
+    return {
+        "feedback_gain": K.ravel().tolist(),
+        "conditional": {
+            "k": k,
+            "wind_std_N": float(np.sqrt(var_w)),
+            "next_state_std": dict(zip(STATES, np.sqrt(var_w) * np.abs(E[:, 0]), strict=True)),
+        },
+        "unconditional_wind_std_N": float(np.sqrt(C[0, 0])),
+        "indirect": {
+            "max_error_std": dict(zip(STATES, std_e.max(axis=0), strict=True)),
+            "max_tube_input_std_N": float(std_u.max()),
+        },
+        "units": "p m, v m/s, theta rad, r rad/s, wind and input N",
+    }
+
+
 def summarize(mc: bm.MonteCarloRun, settings: Mapping[str, Any], command: str) -> dict[str, Any]:
     """The result file: satisfaction per constraint and step, inputs, cost, step times."""
     results = mc.results()
@@ -390,6 +432,7 @@ def summarize(mc: bm.MonteCarloRun, settings: Mapping[str, Any], command: str) -
         "seed": mc.seed,
         "runs": len(results),
         "settings": dict(settings),
+        "design": design_numbers(settings),
         "constraints": satisfaction(results, steps),
         "margins": margins(results),
         "max_abs_u": float(max(r["max_abs_u"] for r in results)),

@@ -109,6 +109,7 @@ def test_constant_and_known_future():
         (lambda: TimeKernel(variance=1.0, lengthscale=1.0, noise=0.0), ValueError, "noise"),
         (lambda: GaussianProcessForecast([]), TypeError, "kernels"),
         (lambda: GaussianProcessForecast([_kernel()], window=0), ValueError, "window"),
+        (lambda: GaussianProcessForecast([_kernel()], cache=0), ValueError, "cache"),
         (lambda: GaussianProcessForecast.fit([], lengthscale=1.0), ValueError, "series"),
         (lambda: ConstantForecast(1).forecast(np.zeros(2)), RuntimeError, "observe"),
         (lambda: KnownFuture(1).forecast(np.zeros(2)), RuntimeError, "set_signal"),
@@ -128,3 +129,17 @@ def test_time_must_not_decrease():
         gp.observe(0.5, np.array([1.0]))
     with pytest.raises(ValueError, match="p"):
         gp.observe(2.0, np.array([1.0, 2.0]))
+
+
+def test_gains_of_a_growing_history_are_kept_for_the_next_loop():
+    gp = GaussianProcessForecast([_kernel()], window=12, stride=1, cache=13)
+    runs = []
+    for _ in range(2):  # two closed loops on the same grid
+        gp.reset()
+        means = []
+        for k in range(12):
+            gp.observe(0.5 * k, np.array([float(k % 3)]))
+            means.append(gp.forecast(0.5 * (k + np.arange(1, 4))).mean)
+        runs.append(np.array(means))
+    assert len(gp._gains) == 12  # one pattern per history length, none evicted
+    np.testing.assert_array_equal(runs[0], runs[1])

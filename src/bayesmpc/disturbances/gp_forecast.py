@@ -98,6 +98,11 @@ class GaussianProcessForecast:
     stride:
         Condition on every ``stride``-th kept measurement, counted back from the
         newest (which is always used); thins a densely sampled history.
+    cache:
+        How many patterns of (history, forecast) times relative to the newest
+        measurement keep their conditioning gains. On a regular grid the pattern repeats
+        every step once the window is full; while the history still grows it changes
+        every step, so ``window + 1`` keeps all of a closed loop's for the next one.
 
     Example
     -------
@@ -109,13 +114,16 @@ class GaussianProcessForecast:
     ((2, 1), (2, 2))
     """
 
-    def __init__(self, kernels: Sequence[TimeKernel], window: int = 48, stride: int = 2) -> None:
+    def __init__(
+        self, kernels: Sequence[TimeKernel], window: int = 48, stride: int = 2, cache: int = 16
+    ) -> None:
         kernels = tuple(kernels)
         if not kernels or not all(isinstance(k, TimeKernel) for k in kernels):
             raise TypeError("kernels must be a non-empty sequence of TimeKernel")
         self.kernels = kernels
         self.window = check_int("window", window, minimum=1)
         self.stride = check_int("stride", stride, minimum=1)
+        self.cache = check_int("cache", cache, minimum=1)
         self._t: deque[float] = deque(maxlen=self.window)
         self._y: deque[np.ndarray] = deque(maxlen=self.window)
         # (channel, relative history times, relative forecast times) -> (gain, covariance):
@@ -180,7 +188,7 @@ class GaussianProcessForecast:
         gain = solve_triangular(L, V, lower=True, trans="T").T
         cov = kernel(times, times) - V.T @ V
         value = (gain, 0.5 * (cov + cov.T))
-        if len(self._gains) >= 16:
+        if len(self._gains) >= self.cache:
             self._gains.pop(next(iter(self._gains)))
         self._gains[key] = value
         return value
