@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -172,3 +176,25 @@ def test_unreachable_scheduler(tmp_path):
             scheduler=f"tcp://127.0.0.1:{_free_port()}",
             progress=False,
         )
+
+
+def test_dask_configuration_is_left_as_it_was(tmp_path):
+    """The comm timeouts apply inside a run only, in a process that had not imported
+    distributed before (dask.config.set would then drop distributed's whole section)."""
+    code = (
+        "import dask\n"
+        "from tests.montecarlo.episodes import echo_case\n"
+        "from bayesmpc.montecarlo import run_monte_carlo\n"
+        f"run_monte_carlo(echo_case, [{{'case': 'a'}}], {str(tmp_path / 'r.jsonl')!r}, "
+        "workers=1, progress=False)\n"
+        "print(dask.config.get('distributed.comm.timeouts.tcp'), "
+        "dask.config.get('distributed.comm.require-encryption'))\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root / "src"), str(root)]))
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+        timeout=600,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[0] == "30s"  # dask's default again

@@ -4,8 +4,8 @@
 module-level ``episode(task, seed, params) -> dict`` for every task on a
 :class:`distributed.LocalCluster` (or an existing cluster by its address) with retries,
 appends every finished task durably to the JSON-lines run log ``out`` and, rerun,
-computes only what is missing. The WWTP campaign (``bayesmpc campaign``) and the crane
-benchmark (``examples/crane.py``) both run on it.
+computes only what is missing. The ``bayesmpc campaign`` command and the examples run
+on it.
 
 The modules, one concept each:
 

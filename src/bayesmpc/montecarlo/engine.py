@@ -132,14 +132,18 @@ def _probe_scheduler(address: str) -> None:
 def open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
     """A ``distributed.Client`` and its label: the scheduler address, or ``"local"``."""
     import dask
+    import distributed  # first: its defaults join dask's configuration on import
 
+    # (a ``dask.config.set`` of distributed keys made before that import would, on exit,
+    # remove the whole ``distributed`` section it did not see)
     with dask.config.set(COMM_TIMEOUTS):
-        yield from _open_client(scheduler, workers)
+        yield from _open_client(distributed, scheduler, workers)
 
 
-def _open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
-    from distributed import Client, LocalCluster
-
+def _open_client(
+    distributed: Any, scheduler: str | None, workers: int
+) -> Iterator[tuple[Any, str]]:
+    Client, LocalCluster = distributed.Client, distributed.LocalCluster
     if scheduler is not None:
         _probe_scheduler(scheduler)
         try:
