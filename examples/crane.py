@@ -357,6 +357,11 @@ def satisfaction(results: Sequence[Mapping[str, Any]], steps: int) -> dict[str, 
                 ),
             },
             "runs_with_a_violation": int(sum(bool(r["violations"][name]) for r in results)),
+            # the guarantee's own test: violations on steps whose tightened first stage
+            # was feasible (no slack), where each edge holds with its probability
+            "violations_without_first_stage_slack": int(
+                sum(len(set(r["violations"][name]) - set(r["slack_steps"])) for r in results)
+            ),
             "every_step_at_or_above_guarantee": bool(np.all(ok / n >= guarantee)),
             "no_step_significantly_below": bool(np.all(cp[:, 1] >= guarantee)),
         }
@@ -496,10 +501,21 @@ def satisfaction_figure(summary: Mapping[str, Any], path: Path) -> list[Path]:
             rate = 100 * np.array(cons[name]["satisfied"]) / n
             (line,) = ax.step(k, rate, where="mid", label=name)
             ax.fill_between(k, cp[:, 0], cp[:, 1], step="mid", alpha=0.2, color=line.get_color())
-        ax.axhline(100 * guarantee, color="k", ls="--", lw=1, label=f"spec: {100 * guarantee:g} %")
+        ax.set_ylim(98.8, 100.05)
+        if guarantee * 100 >= 98.8:
+            ax.axhline(
+                100 * guarantee, color="k", ls="--", lw=1, label=f"spec: {100 * guarantee:g} %"
+            )
+        else:  # far below the axis: named, not drawn
+            ax.plot(
+                [],
+                [],
+                color="k",
+                ls="--",
+                lw=1,
+                label=f"spec: {100 * guarantee:g} % (off the axis)",
+            )
         ax.set_ylabel("runs satisfying it at step k [%]")
-    axes[0, 0].set_ylim(99.0, 100.05)
-    axes[0, 1].set_ylim(85.0, 100.5)
     axes[0, 0].set_title("|p| and |v|: satisfaction per step", fontsize=10)
     axes[0, 1].set_title("θ: satisfaction per step", fontsize=10)
     for name in names[:2]:
@@ -553,6 +569,11 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         f"cost: mean {summary['cost']['mean']:.2f} ± {summary['cost']['stderr']:.2f} (s.e.)",
         f"time per step: median {t['median_of_run_medians']:.2f} ms, "
         f"p99 {t['median_of_run_p99']:.2f} ms (median over runs)",
+        "violations on steps without first-stage slack: "
+        + ", ".join(
+            f"{name} {c['violations_without_first_stage_slack']}"
+            for name, c in summary["constraints"].items()
+        ),
         f"first-stage slack on {summary['first_stage_slack']['steps']} steps; "
         f"solver failures {summary['solver']['failures']}, "
         f"IPOPT re-solves {summary['solver']['ipopt_steps']}",

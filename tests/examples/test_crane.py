@@ -78,8 +78,11 @@ def test_controller_recovers_the_past_wind_from_the_states():
 
 
 def test_satisfaction_counts_and_intervals():
-    results = [{"violations": {c: [] for c in crane.CONSTRAINTS}} for _ in range(10)]
+    results = [
+        {"violations": {c: [] for c in crane.CONSTRAINTS}, "slack_steps": []} for _ in range(10)
+    ]
     results[0]["violations"]["theta <= 0.08"] = [3, 4]
+    results[0]["slack_steps"] = [4]
     results[5]["violations"]["theta <= 0.08"] = [3]
     sat = crane.satisfaction(results, steps=5)["theta <= 0.08"]
     assert sat["satisfied"] == [10, 10, 8, 9, 10]
@@ -88,6 +91,7 @@ def test_satisfaction_counts_and_intervals():
     lo, _ = sat["minimum"]["clopper_pearson_bonferroni"]
     assert lo < sat["minimum"]["clopper_pearson"][0]  # wider: the minimum of 5 steps
     assert sat["runs_with_a_violation"] == 2
+    assert sat["violations_without_first_stage_slack"] == 2  # step 3 of run 0, run 5
     assert not sat["every_step_at_or_above_guarantee"] and sat["no_step_significantly_below"]
 
 
