@@ -24,3 +24,15 @@ def _single_threaded_blas():
     by 10x or more, and results do not depend on it."""
     with threadpool_limits(limits=1):
         yield
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """An existing Dask cluster of 2 worker processes, reached by its scheduler address
+    like a remote one (one per test module)."""
+    from distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+    ) as local:
+        yield local

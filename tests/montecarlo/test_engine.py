@@ -18,17 +18,6 @@ from bayesmpc.montecarlo import MonteCarloIncompleteError, read_runs, run_monte_
 from tests.montecarlo.episodes import calls, echo_case, noisy_mean
 
 
-@pytest.fixture(scope="module")
-def cluster():
-    """An existing cluster, reached by its scheduler address like a remote one."""
-    from distributed import LocalCluster
-
-    with LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
-    ) as local:
-        yield local
-
-
 def _expected(seed: int, task: int, n: int = 5) -> float:
     return float(np.mean(np.random.default_rng([seed, task]).standard_normal(n)))
 
