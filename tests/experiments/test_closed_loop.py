@@ -89,3 +89,34 @@ def test_band_violation_distance():
     X = np.array([5.0, lo - 3.0, lo + 1.0, 2000.0])
     v = band_violations(w, t, X)
     assert v[0] == 0 and v[1] == pytest.approx(3.0) and v[2] == 0 and v[3] > 900
+
+
+def test_known_forecast_gives_the_stochastic_mpc_the_true_influent(trained_run):
+    from bayesmpc.disturbances.base import KnownFuture
+    from bayesmpc.experiments.closed_loop import (
+        InfluentForecastSettings,
+        build_controller,
+        load_models,
+        realization,
+        run_episode,
+    )
+
+    wwtp = WWTPSettings(funnel=FunnelSettings(start_time=1.0))
+    cl = ClosedLoopSettings(
+        days=1.0, horizon=8, jit=False, forecast=InfluentForecastSettings(model="known")
+    )
+    ctrl = build_controller("smpc-gp", load_models(trained_run), wwtp, cl)
+    assert isinstance(ctrl.disturbance, KnownFuture)
+    run_episode(ctrl, "smpc-gp", wwtp, cl, seed=5, run=1)
+    influent, _ = realization(wwtp, 5, 1, 8)
+    times = np.array([0.5, 1.0, 2.0])
+    fc = ctrl.disturbance.forecast(times)
+    np.testing.assert_allclose(np.ravel(fc.mean), influent(times))
+    assert np.all(np.asarray(fc.cov) == 0.0)
+
+
+def test_bad_forecast_model():
+    from bayesmpc.experiments.closed_loop import InfluentForecastSettings
+
+    with pytest.raises(ValueError, match="model must be one of"):
+        InfluentForecastSettings(model="arima")

@@ -58,6 +58,9 @@ CONTROLLERS = (
 DEFAULT_CONTROLLERS = ("nominal", "hybrid-gp", "hybrid-bnn", "smpc-gp", "smpc-bnn")
 
 
+FORECAST_MODELS = ("gp", "constant", "known")
+
+
 @dataclass(frozen=True)
 class InfluentForecastSettings(Settings):
     """The stochastic MPCs' forecast of S_f: a Gaussian process in time (disturbances).
@@ -69,8 +72,9 @@ class InfluentForecastSettings(Settings):
 
     model: str = setting(
         "gp",
-        "gp (Gaussian process in time conditioned on the measured S_f history) or "
-        "constant (the current S_f held over the horizon, no uncertainty; the spec's reading)",
+        "gp (Gaussian process in time conditioned on the measured S_f history), "
+        "constant (the current S_f held over the horizon, no uncertainty; the spec's reading) "
+        "or known (the true future S_f: an oracle for ablations, not a controller)",
     )
     variance: float = setting(6.76e4, "signal variance of the squared-exponential kernel, (mg/L)^2")
     lengthscale: float = setting(4.26, "length scale of the kernel, d")
@@ -83,18 +87,20 @@ class InfluentForecastSettings(Settings):
     )
 
     def validate(self) -> None:
-        if self.model not in ("gp", "constant"):
-            raise ValueError(f"model must be 'gp' or 'constant', got {self.model!r}")
+        if self.model not in FORECAST_MODELS:
+            raise ValueError(f"model must be one of {FORECAST_MODELS}, got {self.model!r}")
         check_positive("variance", self.variance)
         check_positive("lengthscale", self.lengthscale)
         check_positive("noise", self.noise)
         check_int("window", self.window, minimum=1)
         check_int("stride", self.stride, minimum=1)
 
-    def build(self) -> GaussianProcessForecast | None:
+    def build(self) -> GaussianProcessForecast | KnownFuture | None:
         """The forecast model (``None`` for ``model = "constant"``)."""
         if self.model == "constant":
             return None
+        if self.model == "known":
+            return KnownFuture(1)
         kernel = TimeKernel(
             variance=self.variance, lengthscale=self.lengthscale, mean=self.mean, noise=self.noise
         )
@@ -134,7 +140,10 @@ class ClosedLoopSettings(Settings):
         InfluentForecastSettings(), "forecast of the influent S_f over the horizon"
     )
     soft_penalty: float = setting(
-        1.0e7, "exact (L1) penalty per unit slack of the band, in units of x_scale"
+        1.0e10,
+        "exact (L1) penalty per unit slack of the band, in units of x_scale (1e10 = 1e7 per "
+        "mg/L and step: above the cost of any plan that keeps the band, so the band is left "
+        "only where no plan over the horizon keeps it; 1e7 traded the band for tracking cost)",
     )
     cost_trace: bool = setting(False, "add the trace terms of the expected quadratic cost")
     controllers: tuple[str, ...] = setting(DEFAULT_CONTROLLERS, "controllers compared")
@@ -365,7 +374,7 @@ def run_episode(
     """One closed loop of ``controller``; returns the trajectory and its summary."""
     steps = round(cl.days / wwtp.dt)
     influent, noise = realization(wwtp, seed, run, steps)
-    if isinstance(controller.disturbance, KnownFuture):  # the clairvoyant reference
+    if isinstance(controller.disturbance, KnownFuture):  # clairvoyant / known forecast
         controller.disturbance.set_signal(influent)
     controller.reset()
     tic = time.perf_counter()
