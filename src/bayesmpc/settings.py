@@ -56,8 +56,17 @@ def _check_value(where: str, hint: Any, value: Any) -> Any:
         args = typing.get_args(hint)
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
-        elem = args[0] if args else Any
-        return tuple(_check_value(f"{where}[{i}]", elem, v) for i, v in enumerate(value))
+        if not args or (len(args) == 2 and args[1] is Ellipsis):  # tuple[T, ...]: homogeneous
+            elem = args[0] if args else Any
+            return tuple(_check_value(f"{where}[{i}]", elem, v) for i, v in enumerate(value))
+        if len(value) != len(args):  # tuple[A, B, ...]: fixed length, one hint per element
+            raise ConfigError(
+                f"{where}: expected {len(args)} elements, got {len(value)}: {value!r}"
+            )
+        return tuple(
+            _check_value(f"{where}[{i}]", a, v)
+            for i, (a, v) in enumerate(zip(args, value, strict=True))
+        )
     if isinstance(hint, type):
         return _check_scalar(where, hint, value)
     return value

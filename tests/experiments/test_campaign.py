@@ -472,3 +472,19 @@ def test_run_bootstrap_interval():
     assert run_bootstrap_interval([0], [0]) is None
     with pytest.raises(ValueError, match="counts"):
         run_bootstrap_interval([3], [2])
+
+
+def test_calibration_without_a_meeting_gamma_keeps_the_smallest_bound():
+    from bayesmpc.experiments.calibration import closest_gamma
+
+    evals = [
+        {"gamma": 0.0, "bound_value": 0.08},
+        {"gamma": 1.0, "bound_value": 0.027},
+        {"gamma": 1.5, "bound_value": 0.025},
+        {"gamma": 2.0, "bound_value": 0.026},  # the step rate need not fall with gamma
+    ]
+    assert closest_gamma(evals) == 1.5
+    assert (
+        closest_gamma([{"gamma": 0.5, "bound_value": None}, {"gamma": 1.0, "bound_value": None}])
+        == 1.0
+    )

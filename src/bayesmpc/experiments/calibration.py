@@ -101,6 +101,18 @@ def _campaign_name(controller: str, gamma: float) -> str:
     return f"{CALIBRATION_DIR}/{controller}/gamma-{gamma:.4f}"
 
 
+def closest_gamma(evaluations: list[dict[str, Any]]) -> float:
+    """The γ kept when none meets the target: the smallest bound (ties: the smaller γ).
+
+    The step rate need not fall with γ (larger back-offs plan more violations where the
+    band is out of reach), so the largest γ is not necessarily the closest to the target.
+    """
+    scored = [e for e in evaluations if e["bound_value"] is not None]
+    if not scored:
+        return float(max(e["gamma"] for e in evaluations))
+    return float(min(scored, key=lambda e: (e["bound_value"], e["gamma"]))["gamma"])
+
+
 def calibrate(
     run_dir: str | os.PathLike,
     controllers: tuple[str, ...],
@@ -164,7 +176,7 @@ def calibrate(
         evals = [evaluate(name, g) for g in cal.grid]
         ok = [e for e in evals if e["meets_target"]]
         if not ok:
-            out[name] = {"gamma": max(cal.grid), "achieved": False, "evaluations": evals}
+            out[name] = {"gamma": closest_gamma(evals), "achieved": False, "evaluations": evals}
             continue
         first = evals.index(ok[0])
         lo, hi = (cal.grid[first - 1], cal.grid[first]) if first > 0 else (None, cal.grid[0])
@@ -270,7 +282,9 @@ def cli_main(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     for name, c in record["controllers"].items():
-        state = "meets" if c["achieved"] else "does NOT meet (largest gamma of the grid kept)"
+        state = (
+            "meets" if c["achieved"] else "does NOT meet (the gamma with the smallest bound kept)"
+        )
         print(f"{name}: gamma = {c['gamma']:.4f}, {state} the target {record['target']:g}")
     print(f"wrote {Path(args.run) / CALIBRATION_FILE}")
     return 0

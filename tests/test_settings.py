@@ -1,0 +1,29 @@
+"""Strict settings: fixed-length tuple fields (the calibrated gammas) round-trip."""
+
+import pytest
+
+from bayesmpc.errors import ConfigError
+from bayesmpc.experiments.closed_loop import ClosedLoopSettings
+from bayesmpc.experiments.config import CaseStudyConfig
+
+
+def test_calibrated_pairs_round_trip_through_a_plain_dict():
+    # (name, gamma) pairs are tuple[str, float]: each element has its own type
+    cl = ClosedLoopSettings(calibrated=(("smpc-gp", 1.0), ("smpc-bnn", 2.0)))
+    config = CaseStudyConfig(closed_loop=cl)
+    again = CaseStudyConfig.from_dict(config.to_dict())
+    assert again.closed_loop.calibrated == (("smpc-gp", 1.0), ("smpc-bnn", 2.0))
+    assert again.closed_loop.multiplier("smpc-bnn") == 2.0
+
+
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        (["smpc-gp"], "expected 2 elements"),
+        (["smpc-gp", "one"], r"calibrated\[0\]\[1\]: expected a number"),
+        ([1.0, 1.0], r"calibrated\[0\]\[0\]: expected a string"),
+    ],
+)
+def test_bad_calibrated_entry_names_the_element(entry, message):
+    with pytest.raises(ConfigError, match=message):
+        CaseStudyConfig.from_dict({"closed_loop": {"calibrated": [entry]}})
