@@ -637,6 +637,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``bayesmpc`` command: one line on stderr and an exit code per error."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not os.environ.get("MPLBACKEND"):  # figures go to files: no window, no display needed
+        import matplotlib
+
+        matplotlib.use("Agg")
     debug = bool(getattr(args, "debug", False)) or os.environ.get("BAYESMPC_DEBUG") == "1"
     prefix = f"bayesmpc {args.command}: error:"
     try:

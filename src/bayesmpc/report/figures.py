@@ -1,4 +1,9 @@
-"""Reusable figures: consistent style, labelled axes with units, legends."""
+"""Reusable figures: consistent style, labelled axes with units, legends.
+
+Importing this module leaves matplotlib's backend alone (a notebook keeps its inline
+backend; without a display matplotlib falls back to Agg by itself). The ``bayesmpc``
+command selects Agg for the figures it writes, unless ``MPLBACKEND`` says otherwise.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +12,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 if TYPE_CHECKING:
