@@ -12,7 +12,21 @@ from bayesmpc.validation import as_finite_array
 def linearize(
     step: ca.Function, x: np.ndarray, u: np.ndarray, p: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians ``(A, B) = (∂step/∂x, ∂step/∂u)`` of ``step(x, u, p) -> x⁺`` at a point."""
+    """Jacobians ``(A, B) = (∂step/∂x, ∂step/∂u)`` of ``step(x, u, p) -> x⁺`` at a point.
+
+    ``A`` (nx × nx) is in state units per state unit, ``B`` (nx × nu) in state units
+    per input unit.
+
+    Example
+    -------
+    >>> import casadi as ca
+    >>> from bayesmpc import linearize
+    >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
+    >>> step = ca.Function("f", [x, u, p], [x - 0.1 * x**2 + 0.5 * u])
+    >>> A, B = linearize(step, [1.0], [0.0], [])
+    >>> A.tolist(), B.tolist()  # 1 - 0.2 x at x = 1, and 0.5
+    ([[0.8]], [[0.5]])
+    """
     nx, nu, npar = step.size1_in(0), step.size1_in(1), step.size1_in(2)
     xs, us, ps = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
     out = step(xs, us, ps)
@@ -29,11 +43,14 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.n
     """Discrete-time LQR gain ``K`` (nu × nx) for ``u = K x`` (note the sign: ``A + B K``
     is the closed loop), from the discrete algebraic Riccati equation.
 
-    ``Q`` (nx × nx or its diagonal) and ``R`` (nu × nu or its diagonal) are the state
-    and input weights, in the squared units of the states and inputs.
+    ``Q`` (nx × nx or its diagonal) and ``R`` (nu × nu or its diagonal) weigh squared
+    states and inputs (cost per state or input unit squared); ``K`` is in input units
+    per state unit.
 
     Example
     -------
+    >>> import numpy as np
+    >>> from bayesmpc import lqr_gain
     >>> K = lqr_gain(np.array([[1.0]]), np.array([[1.0]]), np.array([1.0]), np.array([1.0]))
     >>> round(float(K[0, 0]), 4)
     -0.618

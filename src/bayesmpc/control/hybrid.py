@@ -11,7 +11,15 @@ from bayesmpc.control.propagation import CovariancePropagation
 
 
 def state_features(nx: int, nu: int) -> ca.Function:
-    """Feature map ``(x, u) -> x``: the learned model sees the states only."""
+    """Feature map ``(x, u) -> x``: the learned model sees the states only.
+
+    Example
+    -------
+    >>> from bayesmpc import state_features
+    >>> features = state_features(nx=2, nu=1)
+    >>> features([1.0, 2.0], [3.0]).full().ravel().tolist()
+    [1.0, 2.0]
+    """
     x, u = ca.SX.sym("x", nx), ca.SX.sym("u", nu)
     return ca.Function("features", [x, u], [x], ["x", "u"], ["z"])
 
@@ -27,8 +35,25 @@ class HybridModel:
     """Nominal step ``f``, a learned mismatch ``x ↦ (mean, var)`` and the input map ``B``.
 
     ``mismatch`` is a CasADi function of the features (e.g. from
-    :meth:`IndependentOutputs.to_casadi`); ``feature_map(x, u)`` builds the features;
-    ``sigma_w`` is the diagonal of Σ^w (process noise in the mismatch space).
+    :meth:`IndependentOutputs.to_casadi`) returning a mean (in the units of the state
+    corrections) and a latent variance (those units squared); ``feature_map(x, u)``
+    builds the features; ``sigma_w`` is the diagonal of Σ^w (process-noise variances in
+    the mismatch space, units squared). ``B`` (nx × nd) maps the mismatch to the states.
+
+    Example
+    -------
+    A scalar model ``x⁺ = 0.9 x + 0.5 u + p`` corrected by a learned ``d(x) = 0.1 x``
+    (here a fixed CasADi function in place of a fitted :class:`IndependentOutputs`):
+
+    >>> import casadi as ca
+    >>> import numpy as np
+    >>> from bayesmpc import HybridModel, state_features
+    >>> x, u, p, z = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p"), ca.SX.sym("z")
+    >>> nominal = ca.Function("f", [x, u, p], [0.9 * x + 0.5 * u + p])
+    >>> learned = ca.Function("d", [z], [0.1 * z, 0.01 + 0 * z], ["x"], ["mean", "var"])
+    >>> model = HybridModel(nominal, learned, np.eye(1), np.array([1e-4]), state_features(1, 1))
+    >>> float(model.mean_step()(1.0, 0.0, 0.0))  # 0.9 + 0.1
+    1.0
     """
 
     nominal: ca.Function

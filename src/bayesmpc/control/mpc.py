@@ -59,10 +59,10 @@ class MPC:
         Optional function of the stage times giving time-varying bounds on the
         soft states (e.g. a band that is known over the whole horizon).
     solver:
-        One of :data:`bayesmpc.control.solvers.SOLVERS`: ``"ipopt"``, or ``"rti"`` /
+        One of ``bayesmpc.control.solvers.SOLVERS``: ``"ipopt"``, or ``"rti"`` /
         ``"rti-<qp>"`` (real-time iteration, IPOPT on its failed or poor steps).
     solver_options:
-        Options of the RTI solvers (:data:`bayesmpc.control.solvers.RTI_OPTIONS`).
+        Options of the RTI solvers (``bayesmpc.control.solvers.RTI_OPTIONS``).
     max_iter, tol, hessian:
         IPOPT iteration limit, tolerance and Hessian (``"exact"`` or ``"limited-memory"``).
     jit:
@@ -77,14 +77,45 @@ class MPC:
         Covariance of the initial state (nx, nx); zero (measured exactly) by default.
     disturbance:
         Forecast of the model parameters over the horizon (a
-        :class:`~bayesmpc.disturbances.DisturbanceModel`). It observes the measured
+        :class:`~bayesmpc.DisturbanceModel`). It observes the measured
         ``p`` at every step; its mean sets each stage's parameters and, in a stochastic
         MPC, its covariance enters the propagation. Without one, the measured ``p`` is
         held over the horizon.
 
-    After each step, :attr:`stats` holds the solver statistics and the plan's first
-    predicted state with its standard deviation (``predicted_next``,
-    ``predicted_next_std``) and slack (``slack_next``), for diagnosing violations.
+    Attributes
+    ----------
+    stats : ~bayesmpc.control.mpc.StepStats
+        After each step: the solver statistics and the plan's first predicted state
+        with its standard deviation (``predicted_next``, ``predicted_next_std``, state
+        units) and slack (``slack_next``), for diagnosing violations;
+        ``stats.solve_time_s`` is the step's wall time in seconds.
+
+    Example
+    -------
+    A nominal MPC for ``x⁺ = 0.9 x + 0.5 u + p`` steering x from 0 to 1 (the input
+    saturates at its bound 1 in the first step), then a stochastic one on the same
+    model with process noise of variance 0.01 and the band 0.8 ≤ x ≤ 1.2 as a 90 %
+    chance constraint: its plan carries a standard deviation of 0.1 into the next step.
+
+    >>> import casadi as ca
+    >>> import numpy as np
+    >>> from bayesmpc import MPC, HybridModel, TrackingOCP, state_features
+    >>> x, u, p, z = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p"), ca.SX.sym("z")
+    >>> step = ca.Function("f", [x, u, p], [0.9 * x + 0.5 * u + p])
+    >>> weights = dict(horizon=10, Q=[1.0], Qt=[10.0], R=[0.1], Rc=[0.0], x_lb=[-5.0],
+    ...                x_ub=[5.0], u_lb=[-1.0], u_ub=[1.0], x_scale=[1.0], u_scale=[1.0])
+    >>> mpc = MPC(TrackingOCP(step=step, **weights), dt=1.0, x_ref=[1.0], u_ref=[0.2])
+    >>> round(float(mpc.make_step(np.array([0.0]), np.array([0.0]))[0]), 3)
+    1.0
+    >>> learned = ca.Function("d", [z], [0 * z, 0 * z], ["x"], ["mean", "var"])
+    >>> model = HybridModel(step, learned, np.eye(1), np.array([0.01]), state_features(1, 1))
+    >>> band = lambda t: (np.full((11, 1), 0.8), np.full((11, 1), 1.2))
+    >>> ocp = TrackingOCP(step=model.mean_step(), **weights, soft_states=(0,),
+    ...                   propagation=model.propagation(), chance_probability=[0.9])
+    >>> smpc = MPC(ocp, dt=1.0, x_ref=[1.0], u_ref=[0.2], soft_bounds=band)
+    >>> u0 = smpc.make_step(np.array([1.0]), np.array([0.0]))
+    >>> bool(smpc.stats.success), smpc.stats.predicted_next_std.round(3).tolist()
+    (True, [0.1])
     """
 
     def __init__(

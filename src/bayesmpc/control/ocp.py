@@ -62,6 +62,35 @@ class TrackingOCP:
     set, those bounds are chance constraints ``P(lo ≤ x_i ≤ hi) ≥ chance_probability[i]``,
     tightened by ``γ q sqrt(Σ_ii)`` with ``γ = backoff_multiplier`` and the Gaussian
     quantile ``q`` of :meth:`quantile` (the stochastic MPC).
+
+    Units: ``Q``, ``Qt`` (diagonals, nx) weigh squared state errors and ``R``, ``Rc``
+    (diagonals, nu) squared input errors and changes, so each is cost per unit squared;
+    the hard bounds ``x_lb`` … ``u_ub`` are in state and input units; ``x_scale`` and
+    ``u_scale`` are typical magnitudes in the same units (the NLP is solved in
+    ``x / x_scale``); slacks, and so ``soft_penalty`` and ``soft_quadratic``, are in
+    the soft state's ``x_scale``.
+
+    Example
+    -------
+    A stochastic OCP over 10 steps of ``x⁺ = 0.9 x + 0.5 u + p`` with the chance
+    constraint ``P(lo ≤ x ≤ hi) ≥ 0.9`` on the state:
+
+    >>> import casadi as ca
+    >>> import numpy as np
+    >>> from bayesmpc import HybridModel, TrackingOCP, state_features
+    >>> x, u, p, z = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p"), ca.SX.sym("z")
+    >>> nominal = ca.Function("f", [x, u, p], [0.9 * x + 0.5 * u + p])
+    >>> learned = ca.Function("d", [z], [0 * z, 0 * z], ["x"], ["mean", "var"])
+    >>> model = HybridModel(nominal, learned, np.eye(1), np.array([0.01]), state_features(1, 1))
+    >>> ocp = TrackingOCP(
+    ...     step=model.mean_step(), horizon=10, Q=[1.0], Qt=[10.0], R=[0.1], Rc=[0.0],
+    ...     x_lb=[-5.0], x_ub=[5.0], u_lb=[-1.0], u_ub=[1.0], x_scale=[1.0], u_scale=[1.0],
+    ...     soft_states=(0,), propagation=model.propagation(), chance_probability=[0.9],
+    ... )
+    >>> ocp.nx, ocp.nu, ocp.horizon
+    (1, 1, 10)
+    >>> ocp.quantile(True).round(4).tolist(), ocp.quantile(False).round(4).tolist()
+    ([1.6449], [1.2816])
     """
 
     step: ca.Function

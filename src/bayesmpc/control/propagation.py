@@ -57,8 +57,26 @@ class CovariancePropagation:
 
     ``mismatch(z) -> (mean, var)`` is the learned model (latent variance) on the
     features ``z = features(x, u)``; ``B`` maps its outputs to the states;
-    ``sigma_w`` is the process-noise covariance diagonal in the mismatch space;
-    ``K`` an optional linear feedback gain (nu × nx), zero by default.
+    ``sigma_w`` is the process-noise covariance diagonal in the mismatch space
+    (units squared); ``K`` an optional linear feedback gain (nu × nx, input units per
+    state unit), zero by default. Covariances are stored as ``vech`` (the lower
+    triangle, column by column) in the states' units squared.
+
+    Example
+    -------
+    For ``x⁺ = 0.9 x + 0.5 u + d + w`` with a learned variance 0.01 and ``Σ^w = 0.01``,
+    ``Σ⁺ = 0.9² Σ + 0.01 + 0.01``:
+
+    >>> import casadi as ca
+    >>> import numpy as np
+    >>> from bayesmpc import CovariancePropagation, state_features
+    >>> x, u, p, z = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p"), ca.SX.sym("z")
+    >>> nominal = ca.Function("f", [x, u, p], [0.9 * x + 0.5 * u + p])
+    >>> learned = ca.Function("d", [z], [0 * z, 0.01 + 0 * z], ["x"], ["mean", "var"])
+    >>> prop = CovariancePropagation(nominal, learned, np.eye(1), np.array([0.01]),
+    ...                              state_features(1, 1))
+    >>> round(float(prop.function()(0.0, 0.0, 0.0, 0.04)), 6)  # 0.81 * 0.04 + 0.02
+    0.0524
     """
 
     nominal: ca.Function

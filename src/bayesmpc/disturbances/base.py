@@ -17,6 +17,17 @@ class Forecast:
     ``mean`` is (n, n_p); ``cov`` is the (n·n_p, n·n_p) covariance of ``mean.ravel()``
     (stage-major: entry ``k * n_p + j`` is parameter ``j`` at stage ``k``), in the
     parameters' units squared.
+
+    Example
+    -------
+    One parameter (an inflow in m/min) at two stages, 0.1 m/min standard deviation at
+    the second one:
+
+    >>> import numpy as np
+    >>> from bayesmpc import Forecast
+    >>> f = Forecast(mean=np.array([[1.0], [1.0]]), cov=np.diag([0.0, 0.01]))
+    >>> f.uncertain
+    True
     """
 
     mean: np.ndarray
@@ -35,7 +46,29 @@ class DisturbanceModel(Protocol):
     ``observe(t, p)`` records the measured parameters at time ``t`` (system time unit);
     ``forecast(times)`` returns the Gaussian :class:`Forecast` of the parameters at
     ``times`` given everything observed; ``reset()`` forgets the history (a new
-    closed loop starts).
+    closed loop starts). Pass one as ``MPC(..., disturbance=...)``; any object with
+    these three methods qualifies.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import ConstantForecast, DisturbanceModel, Forecast
+    >>> class Ramp:  # the last measurement plus 0.1 per time unit, certain
+    ...     def reset(self):
+    ...         self.last = (0.0, np.zeros(1))
+    ...     def observe(self, t, p):
+    ...         self.last = (t, np.asarray(p, float))
+    ...     def forecast(self, times):
+    ...         t0, p0 = self.last
+    ...         mean = p0 + 0.1 * (np.asarray(times)[:, None] - t0)
+    ...         return Forecast(mean, np.zeros((mean.size, mean.size)))
+    >>> isinstance(Ramp(), DisturbanceModel), isinstance(ConstantForecast(1), DisturbanceModel)
+    (True, True)
+    >>> ramp = Ramp()
+    >>> ramp.reset()
+    >>> ramp.observe(0.0, [1.0])
+    >>> ramp.forecast(np.array([1.0, 2.0])).mean.ravel().tolist()
+    [1.1, 1.2]
     """
 
     def reset(self) -> None: ...
@@ -50,6 +83,10 @@ class ConstantForecast:
 
     Example
     -------
+    An influent concentration of 5500 mg/L measured at t = 0 d, forecast at 0 and 0.125 d:
+
+    >>> import numpy as np
+    >>> from bayesmpc import ConstantForecast
     >>> f = ConstantForecast(1)
     >>> f.observe(0.0, np.array([5500.0]))
     >>> f.forecast(np.array([0.0, 0.125])).mean.ravel().tolist()
@@ -82,8 +119,18 @@ class KnownFuture:
 
     Not something a real controller has; it makes reference controllers (a
     perfect-information MPC) that show what limits remain when the future is known.
-    ``signal(times) -> (n,) or (n, n_params)`` is set with :meth:`set_signal` before a
-    closed loop starts.
+    ``signal(times) -> (n,) or (n, n_params)`` (times in the system's time unit, values
+    in the parameters' units) is set with :meth:`set_signal` before a closed loop starts.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import KnownFuture
+    >>> future = KnownFuture(1)
+    >>> future.set_signal(lambda t: 5500.0 + 100.0 * np.sin(t))
+    >>> f = future.forecast(np.array([0.0, np.pi / 2]))
+    >>> f.mean.ravel().tolist(), f.uncertain
+    ([5500.0, 5600.0], False)
     """
 
     def __init__(self, n_params: int) -> None:

@@ -35,7 +35,17 @@ class TimeKernel:
     """Hyperparameters of one channel: ``k(τ,τ') = offset + variance·exp(−Δ²/2ℓ²)``.
 
     ``mean`` and ``noise`` (a variance) are in the channel's units (squared for
-    variances); ``lengthscale`` is in the system's time unit.
+    variances); ``variance`` and ``offset`` in the channel's units squared;
+    ``lengthscale`` is in the system's time unit.
+
+    Example
+    -------
+    A channel in mg/L with a 100 mg/L prior standard deviation and a 2 d lengthscale:
+
+    >>> from bayesmpc import TimeKernel
+    >>> k = TimeKernel(variance=1e4, lengthscale=2.0, mean=5500.0)
+    >>> k([0.0], [0.0, 2.0]).round(1).tolist()  # covariances in (mg/L)²
+    [[10000.0, 6065.3]]
     """
 
     variance: float
@@ -101,6 +111,11 @@ class GaussianProcessForecast:
 
     Example
     -------
+    Eight measurements of a rising influent concentration (mg/L) every 0.125 d, then
+    the forecast at 1 and 1.5 d: a mean (mg/L) and its covariance ((mg/L)²).
+
+    >>> import numpy as np
+    >>> from bayesmpc import GaussianProcessForecast, TimeKernel
     >>> gp = GaussianProcessForecast([TimeKernel(variance=1e4, lengthscale=2.0, mean=5500.0)])
     >>> for k in range(8):
     ...     gp.observe(0.125 * k, np.array([5500.0 + 10.0 * k]))

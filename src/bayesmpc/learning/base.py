@@ -36,9 +36,9 @@ class Regressor(abc.ABC):
     """Single-output probabilistic regressor.
 
     Subclasses set ``kind`` (the artifact kind, e.g. ``"gp"``) and implement
-    :meth:`_fit`, :meth:`_predict`, :meth:`_casadi_expr`, :meth:`_state` and
-    :meth:`_from_state`. Inputs and outputs are in original units; standardization
-    is internal.
+    :meth:`_fit`, :meth:`_predict`, :meth:`_casadi_expr`, :meth:`_summary`,
+    :meth:`_state` and :meth:`_from_state`. Inputs and outputs are in original units;
+    standardization is internal.
     """
 
     kind: ClassVar[str]
@@ -152,7 +152,8 @@ class Regressor(abc.ABC):
     min_points: ClassVar[int] = 2
 
     @abc.abstractmethod
-    def _fit(self, X: np.ndarray, y: np.ndarray) -> None: ...
+    def _fit(self, X: np.ndarray, y: np.ndarray) -> None:
+        """Fit on validated inputs (n, d) and targets (n,) in original units."""
 
     @abc.abstractmethod
     def _predict(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -163,7 +164,8 @@ class Regressor(abc.ABC):
         """Symbolic mean and latent variance for a (d,1) SX input in original units."""
 
     @abc.abstractmethod
-    def _summary(self) -> dict[str, Any]: ...
+    def _summary(self) -> dict[str, Any]:
+        """JSON-ready hyperparameters and sizes, merged into :meth:`summary`."""
 
     @abc.abstractmethod
     def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -171,7 +173,8 @@ class Regressor(abc.ABC):
 
     @classmethod
     @abc.abstractmethod
-    def _from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> Self: ...
+    def _from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> Self:
+        """The fitted model that :meth:`_state` described."""
 
     def _require_fitted(self) -> None:
         if not self._fitted:

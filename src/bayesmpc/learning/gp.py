@@ -466,11 +466,24 @@ class ExactGP(_GPBase):
       variance) and [1e-4, 1] (noise), intersected with the bounds;
     - ``seed``: seed of the restart draws;
     - ``optimize``: ``False`` keeps ``initial_*`` and ``noise_variance`` fixed;
-    - ``subset_threshold``: if set, fit on :func:`distance_subset` of the
+    - ``subset_threshold``: if set, fit on :func:`~bayesmpc.learning.subset.distance_subset` of the
       standardized inputs with this threshold (standardization uses all points);
     - ``lengthscale_bounds`` [1e-2, 1e2], ``signal_variance_bounds`` [1e-3, 1e2],
       ``noise_variance_bounds`` [1e-6, 10]: box for the optimizer;
     - ``max_iter``: L-BFGS-B iterations per start.
+
+    Inputs and targets are in their own (original) units; :meth:`predict` returns the
+    mean in target units and the variance in target units squared.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import ExactGP
+    >>> X = np.linspace(0.0, 1.0, 20)[:, None]
+    >>> gp = ExactGP(n_restarts=0).fit(X, np.sin(2 * np.pi * X[:, 0]))
+    >>> mean, var = gp.predict(np.array([[0.25], [3.0]]))  # inside, far outside the data
+    >>> round(float(mean[0]), 3), bool(var[1] > 1e3 * var[0])
+    (1.0, True)
     """
 
     kind: ClassVar[str] = "gp"

@@ -20,14 +20,32 @@ MANIFEST_VERSION = 2
 
 
 class IndependentOutputs:
-    """One fitted :class:`Regressor` per output, sharing the same inputs.
+    """One fitted :class:`~bayesmpc.learning.base.Regressor` per output, same inputs.
 
     ``predict`` returns arrays of shape (n, n_outputs); ``to_casadi`` maps a (d,1)
-    input to a (n_outputs,1) mean and a (n_outputs,1) latent variance.
+    input to a (n_outputs,1) mean and a (n_outputs,1) latent variance. Means are in
+    each output's units, variances in those units squared.
 
-    ``support`` is an optional :class:`~bayesmpc.learning.support.DataSupport` of the
-    training inputs; it is saved as ``support.json`` + ``support.npz`` next to the
-    models and used by :meth:`to_casadi` only when asked (``caution=True``).
+    Attributes
+    ----------
+    support : ~bayesmpc.learning.support.DataSupport or None
+        The data support of the training inputs, if given; it is saved as
+        ``support.json`` + ``support.npz`` next to the models and used by
+        :meth:`to_casadi` only when asked (``caution=True``).
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import ExactGP, IndependentOutputs
+    >>> X = np.linspace(0.0, 1.0, 20)[:, None]
+    >>> fit = lambda y: ExactGP(n_restarts=0).fit(X, y)
+    >>> model = IndependentOutputs([fit(X[:, 0] ** 2), fit(-X[:, 0])], ["a", "b"])
+    >>> mean, var = model.predict(np.array([[0.5]]))
+    >>> mean.round(3).tolist(), var.shape
+    ([[0.25, -0.5]], (1, 2))
+    >>> mean_fn = model.to_casadi()  # CasADi: x (1,1) -> mean (2,1), var (2,1)
+    >>> np.array(mean_fn(0.5)[0]).round(3).ravel().tolist()
+    [0.25, -0.5]
     """
 
     def __init__(

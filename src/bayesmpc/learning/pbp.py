@@ -357,7 +357,21 @@ class PBPNetwork(Regressor):
     over the data, each followed by an EP sweep over the prior factors), Gamma
     shape/rate of the weight prior precision (``prior_weight_*``) and of the noise
     precision (``prior_noise_*``, standardized units), ``seed`` (initial means and the
-    order of the examples). Features and targets are standardized internally.
+    order of the examples). Features and targets are standardized internally; inputs
+    and targets are in original units, and :meth:`predict` returns the mean in target
+    units and the variance in target units squared.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import PBPNetwork
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-1.0, 1.0, (200, 1))
+    >>> y = np.sin(3.0 * X[:, 0]) + 0.05 * rng.standard_normal(200)
+    >>> bnn = PBPNetwork(hidden=(20,), n_epochs=20, seed=0).fit(X, y)
+    >>> mean, var = bnn.predict(np.array([[0.5], [3.0]]))  # inside, far outside the data
+    >>> bool(abs(mean[0] - np.sin(1.5)) < 0.1), bool(var[1] > 10 * var[0])
+    (True, True)
     """
 
     kind: ClassVar[str] = "bnn"
@@ -501,13 +515,13 @@ class PBPNetwork(Regressor):
 
     @property
     def weight_means(self) -> np.ndarray:
-        """Posterior means of all weights (flat, see :class:`Layout`)."""
+        """Posterior means of all weights (flat, see :class:`~bayesmpc.learning.pbp.Layout`)."""
         self._require_fitted()
         return self._m.copy()
 
     @property
     def weight_variances(self) -> np.ndarray:
-        """Posterior variances of all weights (flat, see :class:`Layout`)."""
+        """Posterior variances of all weights (flat, see :class:`~bayesmpc.learning.pbp.Layout`)."""
         self._require_fitted()
         return self._v.copy()
 

@@ -162,7 +162,19 @@ class SparseGP(_GPBase):
       hyperparameters (``True``) or keep the k-means ones;
     - ``jitter``: jitter added to Kuu relative to the signal variance.
 
-    :attr:`log_marginal_likelihood` holds the final value of the VFE bound.
+    :attr:`log_marginal_likelihood` holds the final value of the VFE bound. Units as
+    in :class:`ExactGP`: original units in, target units (squared for variances) out.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import SparseGP
+    >>> X = np.linspace(0.0, 1.0, 20)[:, None]
+    >>> sgp = SparseGP(n_inducing=8, optimize_inducing=False, n_restarts=0)
+    >>> sgp = sgp.fit(X, np.sin(2 * np.pi * X[:, 0]))
+    >>> mean, var = sgp.predict(np.array([[0.25], [3.0]]))
+    >>> round(float(mean[0]), 2), bool(var[1] > 1e3 * var[0])
+    (1.0, True)
     """
 
     kind: ClassVar[str] = "sparse-gp"

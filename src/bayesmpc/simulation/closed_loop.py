@@ -38,7 +38,24 @@ def simulate(
     The parameters ``p = disturbance(t)`` are held over each interval [t, t + dt] and
     passed to the controller. ``noise`` (steps, nx) is added to the state after each
     interval; the state is then clipped below at ``state_min`` (e.g. zero for
-    concentrations). All states are measured exactly.
+    concentrations). All states are measured exactly. ``dt`` is in the plant's time
+    unit, ``noise`` and ``state_min`` in state units. Any object with ``make_step`` is
+    a controller (an :class:`MPC`, or the proportional law below).
+
+    Example
+    -------
+    >>> import casadi as ca
+    >>> import numpy as np
+    >>> from bayesmpc import simulate
+    >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p")
+    >>> plant = ca.Function("plant", [x, u, p], [0.9 * x + 0.5 * u + p])
+    >>> class Proportional:
+    ...     def make_step(self, x, p, t):
+    ...         return 0.2 + 0.4 * (1.0 - x)  # steady input plus feedback towards x = 1
+    >>> traj = simulate(plant, Proportional(), x0=[0.0], steps=30, dt=1.0,
+    ...                 disturbance=lambda t: [0.0], names=(("x",), ("u",), ("p",)))
+    >>> traj.n_steps, round(float(traj.x[-1, 0]), 3)
+    (30, 1.0)
     """
     steps = check_int("steps", steps, minimum=1)
     dt = check_positive("dt", dt)

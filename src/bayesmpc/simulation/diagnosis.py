@@ -38,7 +38,20 @@ def classify_violations(
 
     All arrays are (n,): the realized next state, the bounds at its time, and the slack
     the controller planned for that stage (NaN: the controller did not say; such a
-    violation counts as unplanned).
+    violation counts as unplanned). States and bounds share the state's units; the
+    slack is in the units the controller reports (a slack above ``tolerance`` marks the
+    violation as planned).
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import classify_violations
+    >>> counts = classify_violations(
+    ...     x_next=np.array([0.5, 1.5, 2.5, 0.2]), lo=np.ones(4), hi=np.full(4, 2.0),
+    ...     slack_next=np.array([0.0, 0.0, 0.3, np.nan]),
+    ... )
+    >>> counts["violations_lower"], counts["violations_upper"], counts["planned_upper"]
+    (2, 1, 1)
     """
     x_next, lo, hi, slack = (
         np.asarray(a, dtype=float).ravel() for a in (x_next, lo, hi, slack_next)

@@ -34,7 +34,7 @@ class LeastViolationPlan:
 
     @property
     def unavoidable(self) -> np.ndarray:
-        """Boolean (n,): the band at x_{k+1} cannot be kept by any input sequence."""
+        """Whether no input sequence could have kept the band at x_{k+1}, per step (n,)."""
         return self.violation > VIOLATION_TOLERANCE
 
 
@@ -42,8 +42,26 @@ class LeastViolationPlanner:
     """One NLP over ``steps`` steps of ``step(x, u, p) -> x⁺``, built once, solved per run.
 
     ``soft_state`` is the index of the banded state; ``u_lb``/``u_ub`` and
-    ``x_lb``/``x_ub`` the hard bounds; ``x_scale``/``u_scale`` typical magnitudes.
-    A small penalty ``rate_weight`` on input changes makes the plan unique.
+    ``x_lb``/``x_ub`` the hard bounds; ``x_scale``/``u_scale`` typical magnitudes (all
+    in the states' and inputs' units). A small penalty ``rate_weight`` on input changes
+    makes the plan unique. Violations are in the banded state's units.
+
+    Example
+    -------
+    From 0, an integrator ``x⁺ = x + u`` with ``|u| ≤ 0.5`` reaches the band
+    ``1.5 ≤ x`` only at the third step; no input can avoid missing it by 1 and 0.5
+    at the first two:
+
+    >>> import casadi as ca
+    >>> import numpy as np
+    >>> from bayesmpc import LeastViolationPlanner
+    >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
+    >>> step = ca.Function("f", [x, u, p], [x + u])
+    >>> oracle = LeastViolationPlanner(step, steps=3, soft_state=0, u_lb=[-0.5], u_ub=[0.5],
+    ...                                x_lb=[-10.0], x_ub=[10.0], x_scale=[1.0], u_scale=[1.0])
+    >>> plan = oracle.solve([0.0], np.zeros((3, 0)), lo=np.full(3, 1.5), hi=np.full(3, np.inf))
+    >>> plan.violation.round(3).tolist(), plan.unavoidable.tolist()
+    ([1.0, 0.5, 0.0], [True, True, False])
     """
 
     def __init__(

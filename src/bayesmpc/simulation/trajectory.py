@@ -17,8 +17,30 @@ class Trajectory:
     """A simulated closed loop of ``n`` steps.
 
     ``t`` (n+1,) in the system's time unit; ``x`` (n+1, nx) states; ``u`` (n, nu)
-    inputs; ``p`` (n, np) parameters in force (disturbances); ``solve_time_s``,
-    ``success``, ``iterations`` and ``slack_max`` (n,) per-step solver statistics.
+    inputs; ``p`` (n, np) parameters in force (disturbances); ``solve_time_s``
+    (seconds), ``success``, ``iterations`` and ``slack_max`` (n,) per-step solver
+    statistics. States, inputs and parameters are in the system's units.
+
+    Example
+    -------
+    Usually returned by :func:`simulate`; here built by hand for two steps of a tank
+    level ``h`` (m) under an inflow ``q`` (m/min), sampled every minute:
+
+    >>> import numpy as np
+    >>> from bayesmpc import Trajectory
+    >>> traj = Trajectory(
+    ...     t=np.array([0.0, 1.0, 2.0]), x=np.array([[1.0], [1.1], [1.15]]),
+    ...     u=np.array([[0.6], [0.6]]), p=np.zeros((2, 0)), solve_time_s=np.full(2, 1e-3),
+    ...     success=np.ones(2, bool), iterations=np.full(2, 4), slack_max=np.zeros(2),
+    ...     state_names=("h",), input_names=("q",), param_names=(),
+    ... )
+    >>> traj.to_pandas()[["t", "h", "q"]].to_numpy().tolist()
+    [[0.0, 1.0, 0.6], [1.0, 1.1, 0.6], [2.0, 1.15, nan]]
+    >>> fig = traj.plot(units={"h": "m", "q": "m/min"}, time_unit="min")
+    >>> [ax.get_ylabel() for ax in fig.axes]
+    ['h [m]', 'q [m/min]']
+    >>> import matplotlib.pyplot as plt
+    >>> plt.close(fig)
     """
 
     t: np.ndarray

@@ -22,7 +22,25 @@ REFERENCE_INTEGRATORS = ("cvodes", "idas", "rk", "collocation")
 class System:
     """A continuous-time ODE with named states, inputs and parameters.
 
-    ``rhs`` is a CasADi function ``(x, u, p) -> dx/dt`` with column-vector arguments.
+    ``rhs`` is a CasADi function ``(x, u, p) -> dx/dt`` with column-vector arguments;
+    ``dx/dt`` is in state units per time unit of the system (bayesmpc attaches no unit
+    to time: pick one and use it for every ``dt``).
+
+    Example
+    -------
+    A tank with level ``h`` (m), inflow ``q`` and an unmeasured extra inflow ``d``
+    (both m/min) and an outflow of 0.5 h per minute:
+
+    >>> import casadi as ca
+    >>> from bayesmpc import System
+    >>> h, q, d = ca.SX.sym("h"), ca.SX.sym("q"), ca.SX.sym("d")
+    >>> tank = System.from_expressions(
+    ...     "tank", h, q, d, q + d - 0.5 * h, states=["h"], inputs=["q"], params=["d"]
+    ... )
+    >>> tank.nx, tank.nu, tank.np
+    (1, 1, 1)
+    >>> float(tank.rhs(1.0, 0.2, 0.0))  # dh/dt in m/min at h = 1 m, q = 0.2 m/min
+    -0.3
     """
 
     name: str
@@ -86,6 +104,19 @@ def discretize(system: System, dt: float, method: str = "rk4", substeps: int = 1
     The default is classical fourth-order Runge-Kutta with ``substeps`` equal
     substeps and the input and parameters held constant over the interval. The
     result is an expanded SX function, cheap to embed in an NLP.
+
+    Example
+    -------
+    The decay ``dx/dt = -0.5 x`` over ``dt = 0.1``: the exact answer is
+    ``exp(-0.05) = 0.9512294...``.
+
+    >>> import casadi as ca
+    >>> from bayesmpc import System, discretize
+    >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
+    >>> decay = System.from_expressions("decay", x, u, p, -0.5 * x + u, ["x"], ["u"])
+    >>> F = discretize(decay, dt=0.1)
+    >>> round(float(F(1.0, 0.0, [])), 7)
+    0.9512294
     """
     dt = check_positive("dt", dt)
     check_choice("method", method, DISCRETIZATION_METHODS)
@@ -117,7 +148,18 @@ def reference_integrator(
     """Accurate variable-step integration ``F(x, u, p) -> x_next`` over ``dt``.
 
     Uses CasADi's ``integrator`` (SUNDIALS CVODES by default) with the input and
-    parameters held constant over the interval. Intended for simulating plants.
+    parameters held constant over the interval; ``abstol`` is in state units.
+    Intended for simulating plants.
+
+    Example
+    -------
+    >>> import casadi as ca
+    >>> from bayesmpc import System, reference_integrator
+    >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
+    >>> decay = System.from_expressions("decay", x, u, p, -0.5 * x + u, ["x"], ["u"])
+    >>> plant = reference_integrator(decay, dt=0.1)
+    >>> round(float(plant(1.0, 0.0, [])), 9)  # exp(-0.05)
+    0.951229425
     """
     dt = check_positive("dt", dt)
     check_choice("method", method, REFERENCE_INTEGRATORS)
