@@ -1,6 +1,7 @@
 """The trust study of issue 15 on a trained run: records what `bayesmpc evaluate` measures.
 
-Runs the evaluation stage (``evaluate_run``, default settings) on ``--run DIR`` and writes
+Runs the evaluation stage (``evaluate_run``, default settings but the full leave-one-run-out
+check: every model refitted per held-out run) on ``--run DIR`` and writes
 ``benchmarks/results/trust.json``: the random-split and leave-one-run-out metrics, the
 multi-step predictive-band study over the step targets, and the data-support settings of
 each model; the study's figures are copied to ``docs/figures/trust_*.png``. Run:
@@ -16,7 +17,8 @@ import shutil
 import time
 from pathlib import Path
 
-from bayesmpc.experiments.evaluate import evaluate_run, load_models
+from bayesmpc.experiments.config import CaseStudyConfig
+from bayesmpc.experiments.evaluate import MODEL_KINDS, evaluate_run, load_models
 from bayesmpc.io import read_json, write_json
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -34,7 +36,13 @@ def main() -> None:
     )
     args = parser.parse_args()
     tic = time.perf_counter()
-    metrics = read_json(args.run / "metrics.json") if args.no_evaluate else evaluate_run(args.run)
+    config = CaseStudyConfig()
+    config = config.replace(
+        evaluation=config.evaluation.replace(leave_one_run_out_models=MODEL_KINDS)
+    )
+    metrics = (
+        read_json(args.run / "metrics.json") if args.no_evaluate else evaluate_run(args.run, config)
+    )
     seconds = time.perf_counter() - tic
     models = load_models(args.run)
     write_json(

@@ -1,14 +1,12 @@
 import numpy as np
 import pytest
 
-from bayesmpc.cli import main
 from bayesmpc.experiments.closed_loop import (
     CONTROLLERS,
     ClosedLoopSettings,
     band_violations,
     compare_controllers,
 )
-from bayesmpc.experiments.train import TrainingSettings, train_models
 from bayesmpc.io import read_json
 from bayesmpc.systems.wwtp import FunnelSettings, WWTPSettings
 
@@ -22,16 +20,6 @@ KEYS = (
     "failures",
     "soft_slack_max",
 )
-
-
-@pytest.fixture(scope="module")
-def trained_run(tmp_path_factory):
-    run = tmp_path_factory.mktemp("run")
-    assert main(["generate-data", "--out", str(run), "--runs", "2", "--days", "6", "--quiet"]) == 0
-    settings = TrainingSettings(bnn_epochs=2, sparse_n_inducing=10, gp_restarts=1)
-    for kind in ("gp", "sparse-gp", "bnn"):
-        train_models(run, kind, run, settings)
-    return run
 
 
 def test_every_controller_runs_a_short_closed_loop(trained_run):

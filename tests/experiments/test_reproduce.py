@@ -21,6 +21,7 @@ from bayesmpc.experiments.reproduce import (
     training_settings_for,
 )
 from bayesmpc.experiments.stages import StageRunner, path_digest, stage_key
+from bayesmpc.io import write_json
 
 RESULT_KEYS = {
     "version",
@@ -140,7 +141,7 @@ def test_quick_config_crosses_the_band_start() -> None:
     cfg = quick_config(CaseStudyConfig())
     start = cfg.wwtp.funnel.start_time
     assert cfg.closed_loop.days > start
-    assert cfg.timing.steps * cfg.wwtp.dt > start
+    assert cfg.timing.steps < CaseStudyConfig().timing.steps
     assert cfg.data.runs < CaseStudyConfig().data.runs
     assert max(cfg.timing.gp_sizes) < max(CaseStudyConfig().timing.gp_sizes)
 
@@ -181,13 +182,48 @@ def _fake_results() -> dict:
         },
         "metrics": {k: {"X": metric, "S": metric} for k in ("gp", "bnn")},
         "closed_loop": {"nominal": {**cl_entry, "violations": 7}, "smpc-gp": cl_entry},
-        "timing": {
-            "gp": [
-                {"n_points": 10, "total_s": 1.0, "median_step_ms": 2.0},
-                {"n_points": 100, "total_s": 9.0, "median_step_ms": 20.0},
-            ],
-            "sparse_gp": [],
-            "bnn": {"n_points": 80, "total_s": 5.0, "median_step_ms": 10.0},
+        "timing": {},  # the report reads timing.json
+    }
+
+
+def _fake_timing() -> dict:
+    def run(median: float) -> dict:
+        return {
+            "build_s": 1.0,
+            "median_step_ms": median,
+            "interval_ms": [0.9 * median, 1.1 * median],
+            "q25_ms": 0.95 * median,
+            "q75_ms": 1.05 * median,
+            "fallbacks": 0,
+            "failures": 0,
+        }
+
+    def entry(n: int, exact: float, linearized: float) -> dict:
+        return {
+            "n_points": n,
+            "fit_s": 0.1,
+            "formulations": {"exact": run(exact), "linearized": run(linearized)},
+        }
+
+    crossed = {"status": "crossed", "size": 50.0, "interval": [40.0, 60.0], "confidence": 0.95}
+    return {
+        "settings": {"confidence": 0.95},
+        "formulations": ["exact", "linearized"],
+        "clock": "cpu",
+        "jit": False,
+        "window": {"timed_steps": 20, "start_d": 30.0},
+        "sparse_n_inducing": 50,
+        "gp": [entry(10, 2.0, 2.0), entry(100, 20.0, 10.0)],
+        "sparse_gp": [],
+        "bnn": entry(80, 10.0, 20.0),
+        "crossover": {
+            "exact": {**crossed, "fraction": {"crossed": 1.0}},
+            "linearized": {
+                "status": "not-within-sizes",
+                "size": None,
+                "interval": [None, None],
+                "fraction": {"crossed": 0.0},
+            },
         },
     }
 
@@ -199,11 +235,18 @@ def test_report_embeds_figures_and_reads_the_numbers(tmp_path: Path) -> None:
     fig, ax = styled_figure()
     ax.plot([0, 1], [0, 1])
     save_figure(fig, tmp_path / "figures" / "timing")
+    write_json(tmp_path / "timing.json", _fake_timing())
     html_path, md_path = write_report(tmp_path, _fake_results())
     html = html_path.read_text()
     assert html.count("data:image/png;base64,") == 1 and "<table>" in html
     assert "Most violations: nominal (7 steps" in html
-    assert "costs more than the BNN at 100 points" in html  # 9 s > 5 s at n = 100
+    assert "costs more than the BNN from n ≈ 50 training points on" in html
+    assert "95 % bootstrap interval 40–60" in html or "95% bootstrap interval 40–60" in html
+    assert "stays cheaper than the BNN up to 100 points: no crossover" in html
+    assert (
+        "from 10 to 100 training points the exact GP&#x27;s median step goes from 2.0 to 20.0"
+        in html
+    )
     md = md_path.read_text()
     assert "](figures/timing.png)" in md and "| controller |" in md
 
@@ -223,10 +266,12 @@ def _assert_results(out: Path) -> dict:
     assert results["metrics"] == json.loads((out / "metrics.json").read_text())
     assert results["closed_loop"] == json.loads((out / "closed_loop.json").read_text())
     timing = results["timing"]
-    assert set(timing) == {"gp", "sparse_gp", "bnn"}
-    assert [e["n_points"] for e in timing["gp"]] == [10, 50]
-    assert all(set(e) == {"n_points", "total_s", "median_step_ms"} for e in timing["gp"])
-    assert set(timing["bnn"]) == {"total_s", "median_step_ms"}
+    assert set(timing) == {"formulations", "clock", "gp", "sparse_gp", "bnn", "crossover"}
+    assert [e["n_points"] for e in timing["gp"]] == [10, 50, 150]
+    assert set(timing["crossover"]) == {"exact", "linearized"}
+    for e in [*timing["gp"], timing["bnn"]]:
+        assert set(e) == {"n_points", "median_step_ms", "interval_ms"}
+        assert set(e["median_step_ms"]) == {"exact", "linearized"}
     html = (out / "report.html").read_text()
     pngs = sorted((out / "figures").glob("*.png"))
     assert {p.stem for p in pngs} >= set(FIGURES)

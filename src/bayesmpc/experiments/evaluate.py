@@ -40,7 +40,8 @@ TEST split of the data set and writes into ``run_dir``:
     band, and whether F lies outside the training data's steady-state F range.
 ``metrics["leave_one_run_out"]`` and ``calibration_loro.csv``
     Leave-one-run-out test metrics next to the random split (see
-    :func:`leave_one_run_out`), when ``leave_one_run_out`` is on.
+    :func:`leave_one_run_out`) of the ``leave_one_run_out_models`` (the exact GP by
+    default), when ``leave_one_run_out`` is on.
 ``figures/``
     ``calibration``, ``std_heatmaps`` (each model's own training points: the exact
     GP's subset; the sparse GP's inducing inputs; the edge of the data support),
@@ -134,8 +135,14 @@ class EvaluationSettings(Settings):
     band_level: float = setting(0.95, "central probability of the predictive bands")
     leave_one_run_out: bool = setting(
         True,
-        "also evaluate leave-one-run-out: refit each model without one closed-loop run, "
-        "test on that whole run (one refit per run and model)",
+        "also evaluate leave-one-run-out: refit each model of leave_one_run_out_models "
+        "without one closed-loop run, test on that whole run (one refit per run and model)",
+    )
+    leave_one_run_out_models: tuple[str, ...] = setting(
+        ("gp",),
+        "models refitted per held-out run: the exact GP by default (a refit takes a fraction "
+        "of a second); each refit of sparse-gp or bnn costs what training it costs, so the "
+        "full check (gp, sparse-gp, bnn) adds about 6 trainings of each",
     )
     heatmap_resolution: int = setting(120, "grid points per axis of the std heat maps")
     heatmap_padding: float = setting(
@@ -146,6 +153,17 @@ class EvaluationSettings(Settings):
         for name in ("step_from", "step_to", "step_days", "step_influent"):
             check_positive(name, getattr(self, name))
         check_int("heatmap_resolution", self.heatmap_resolution, minimum=2)
+        if self.leave_one_run_out and not self.leave_one_run_out_models:
+            raise ValueError(
+                "leave_one_run_out_models must name at least one model "
+                "(or set leave_one_run_out = false)"
+            )
+        for kind in self.leave_one_run_out_models:
+            check_choice("leave_one_run_out_models entry", kind, MODEL_KINDS)
+        if len(set(self.leave_one_run_out_models)) != len(self.leave_one_run_out_models):
+            raise ValueError(
+                f"leave_one_run_out_models names a model twice: {list(self.leave_one_run_out_models)}"
+            )
         if not self.step_targets:
             raise ValueError("step_targets must name at least one input F")
         for value in self.step_targets:
@@ -306,6 +324,7 @@ def leave_one_run_out(
     out["support_deficit"] = deficits
     out["setup"] = {
         "runs": runs,
+        "models": list(kinds),
         "train": "TRAIN-split samples of the other runs",
         "test": "every sample of the held-out run",
         "pooled": "metrics over the held-out predictions of all runs",
@@ -834,11 +853,12 @@ def evaluate_run(
     horizon = getattr(getattr(config, "closed_loop", None), "horizon", 32)
     steps, steps_table = step_band_study(wwtp, settings, bundles, F_range, horizon)
     loro = loro_curves = None
-    if settings.leave_one_run_out:
+    loro_kinds = [k for k in bundles if k in settings.leave_one_run_out_models]
+    if settings.leave_one_run_out and loro_kinds:
         loro, loro_curves = leave_one_run_out(
             data_dir,
-            list(bundles),
-            {k: model_training_settings(run_dir, k) for k in bundles},
+            loro_kinds,
+            {k: model_training_settings(run_dir, k) for k in loro_kinds},
             scaler,
         )
     metrics: dict[str, Any] = {

@@ -105,9 +105,9 @@ QUICK_OVERRIDES: dict[str, Any] = {
         "x0": (1000.0, 110.0),
         "funnel": {"start_time": 4.0, "lower_offset": 2.5, "upper_offset": 2.5},
     },
-    # Two exact-GP sizes, one sparse size, the same 64 steps as the closed loop (so the
-    # BNN's run of the closed-loop comparison is reused).
-    "timing": {"gp_sizes": (10, 50), "sparse_sizes": (200,), "steps": 64},
+    # Three exact-GP sizes, the sparse GP of the train stage, a short window (from the
+    # band start at 4 d) and fewer bootstrap resamples.
+    "timing": {"gp_sizes": (10, 50, 150), "steps": 6, "warmup": 1, "bootstrap": 200},
 }
 """What ``--quick`` changes, applied on top of the defaults or ``--config``."""
 
@@ -199,16 +199,7 @@ def _closed_loop_stage(out: Path, cfg: CaseStudyConfig, seed: int, progress: boo
 def _timing_stage(out: Path, cfg: CaseStudyConfig, seed: int, progress: bool, jobs: int) -> None:
     from bayesmpc.experiments.timing import timing_study
 
-    bnn_run = read_json(out / "closed_loop.json")["smpc-bnn"] if _reuse_bnn_run(cfg) else None
-    timing_study(out, cfg, seed=seed, progress=progress, jobs=jobs, bnn_run=bnn_run)
-
-
-def _reuse_bnn_run(cfg: CaseStudyConfig) -> bool:
-    """Whether the closed-loop stage's ``smpc-bnn`` run is the timing study's BNN run."""
-    steps = round(cfg.closed_loop.days / cfg.wwtp.dt)
-    return (
-        cfg.timing.bnn and "smpc-bnn" in cfg.closed_loop.controllers and (steps == cfg.timing.steps)
-    )
+    timing_study(out, cfg, seed=seed, progress=progress, jobs=jobs)
 
 
 def _closed_loop_kinds(cfg: CaseStudyConfig) -> list[str]:
@@ -225,12 +216,8 @@ def collect_results(
 
     data = read_json(out / "dataset.json")
     gp = read_json(out / "gp" / "summary.json")["outputs"]
-    timing = read_json(out / "timing.json")
+    from bayesmpc.experiments.timing import results_summary
 
-    def short(entry: Mapping[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
-        return {k: entry[k] for k in keys}
-
-    point = ("n_points", "total_s", "median_step_ms")
     return {
         "version": __version__,
         "config": cfg.to_dict(),
@@ -250,11 +237,7 @@ def collect_results(
         },
         "metrics": read_json(out / "metrics.json"),
         "closed_loop": read_json(out / "closed_loop.json"),
-        "timing": {
-            "gp": [short(e, point) for e in timing["gp"]],
-            "sparse_gp": [short(e, point) for e in timing["sparse_gp"]],
-            "bnn": short(timing["bnn"], point[1:]) if timing.get("bnn") else None,
-        },
+        "timing": results_summary(read_json(out / "timing.json")),
     }
 
 
@@ -349,7 +332,6 @@ def reproduce(
                 outputs=STAGE_OUTPUTS["closed-loop"],
             )
             cl_timing = {k: v for k, v in cl.items() if k not in ("controllers", "days")}
-            reuse = _reuse_bnn_run(cfg)
             step(
                 "timing",
                 {
@@ -358,15 +340,9 @@ def reproduce(
                     "closed_loop": cl_timing,
                     "timing": c["timing"],
                     "seed": seed,
-                    "reuse_bnn_run": reuse,
                 },
                 lambda: _timing_stage(out, cfg, seed, progress, jobs),
-                inputs=[
-                    *data_in,
-                    out / "sparse-gp",
-                    out / "bnn",
-                    *([out / "closed_loop.json"] if reuse else []),
-                ],
+                inputs=[*data_in, *(out / k for k in MODEL_KINDS)],
                 outputs=STAGE_OUTPUTS["timing"],
             )
             results = collect_results(out, cfg, seed, runner)

@@ -1,32 +1,60 @@
-"""Computation-time study (spec section 8): stochastic-MPC cost versus GP training-set size.
+"""Computation-time study (spec section 8): stochastic-MPC step time versus GP size.
 
-For every size in ``gp_sizes`` an exact GP per output is fitted on the first ``n``
-points of one seeded random permutation of the TRAINING split (nested subsets, no
-distance thinning; hyperparameters by maximizing the log marginal likelihood with
-the case study's fixed noise variances, from ``gp_restarts`` + 1 starts) and the stochastic MPC ``smpc-gp`` runs the
-closed loop with it. For every size in ``sparse_sizes`` the same is done with the
-sparse (VFE) GP and ``smpc-sparse-gp``; size 0 means the whole training split, for
-which the sparse GP already trained in ``run_dir/sparse-gp`` is reused when it was
-trained with the same settings on the same number of points. The stochastic MPC with
-the BNN of ``run_dir/bnn`` runs the same closed loop once, for comparison: its cost
-does not depend on the data size.
+The study times the stochastic MPC with learned models trained on growing data, in
+both formulations of the learned mean (``closed_loop.learned_mean``):
 
-Every closed loop is run 0 of ``seed`` (the realization of the closed-loop
-comparison), from start-up, for ``steps`` steps. Times are the solver's own wall time
-per step (``MPC`` solve time), summed (``total_s``) and as median and 90th percentile
-(``median_step_ms``, ``p90_step_ms``); ``fit_s`` is the fitting time of both outputs.
+- ``exact``: the learned model inlined in every stage of the NLP (the paper's
+  formulation): the solver evaluates the GP, and its derivatives, at every
+  iteration, so the step cost grows with the GP's training points n;
+- ``linearized`` (bayesmpc's default): the learned mean and its Jacobian evaluated
+  once per step along the shifted plan; the NLP itself then costs what the nominal
+  MPC costs, and only that one evaluation grows with n.
 
-``jobs > 1`` runs the closed loops in that many worker processes
+In both, the zero-order tightening evaluates the learned variance along the plan once
+per step (O(n²) per stage for an exact GP).
+
+**Models.** For every size in ``gp_sizes`` an exact GP per output is conditioned on
+the first ``n`` points of one seeded random permutation of the TRAINING split (nested
+subsets, no distance thinning) with the case study's fixed noise variances and, by
+default (``gp_hyperparameters = "case-study"``), the lengthscales and signal variance
+of the case-study GP in ``run_dir/gp``, as the paper's study does; with ``"fit"`` they
+maximize the log marginal likelihood of each subset, from ``gp_restarts`` + 1 starts
+(the step cost depends on n, not on the hyperparameters). For every size in ``sparse_sizes`` the same is done with the sparse (VFE)
+GP; size 0 means the whole training split, for which the sparse GP already trained
+in ``run_dir/sparse-gp`` is reused when it was trained with the same settings on the
+same number of points. The BNN of ``run_dir/bnn`` is the reference whose cost does
+not depend on the data size. Sizes above the training split are skipped.
+
+**Timed window.** Every (model, formulation) runs the same window of the closed loop
+of realization 0 of ``seed`` (the influent and noise of the closed-loop comparison):
+from the band start (``wwtp.funnel.start_time``), where the chance constraint acts,
+with the plant at the reference steady state (``wwtp.x_ref``) and the influent
+forecast fed with the measured history it would hold there; ``warmup`` steps that
+are not timed (the first, cold-started ones), then ``steps`` timed steps. A step's
+time is that of the controller's whole ``make_step`` (set-up, learned terms,
+back-offs, solver): its CPU time (``clock = "cpu"``, robust to other load on the
+machine) or wall time; both are recorded. The controllers run without JIT by default
+(``jit``): compiling an exact GP of hundreds of points takes longer than the study.
+
+**Statistics.** Per (model, formulation): the median step time with a percentile-
+bootstrap interval, quartiles and p90 (:func:`~bayesmpc.experiments.crossover.
+median_summary`). Per formulation: the crossover size, the number of GP points from
+which on the exact GP's median step costs more than the BNN's, interpolated in log-log
+scale, with its bootstrap interval over the step times of every size and of the BNN
+(:func:`~bayesmpc.experiments.crossover.bootstrap_crossover`), or the statement that
+there is none within the sizes measured.
+
+``jobs > 1`` runs the models in that many worker processes
 (:class:`concurrent.futures.ProcessPoolExecutor`, ``spawn``). It shortens the wall
-time but the processes compete for the cores, so step times are then measured under
-load: keep ``jobs = 1`` (the default) for numbers to quote.
+time, but the processes compete for the cores: keep ``jobs = 1`` (the default) for
+numbers to quote.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -37,15 +65,21 @@ import numpy as np
 
 from bayesmpc.io import read_json, write_json
 from bayesmpc.settings import Settings, setting
-from bayesmpc.validation import check_int
+from bayesmpc.validation import check_choice, check_int, check_probability
 
 if TYPE_CHECKING:
+    from bayesmpc.control.mpc import MPC
     from bayesmpc.experiments.config import CaseStudyConfig
     from bayesmpc.learning.multi_output import IndependentOutputs
 
 TIMING_FILE = "timing.json"
 FIGURE_STEM = "figures/timing"
+FORMULATIONS = ("exact", "linearized")
+CLOCKS = ("cpu", "wall")
+GP_HYPERPARAMETERS = ("case-study", "fit")
+GROUPS = ("gp", "sparse_gp", "bnn")
 _SUBSET_STREAM = 20_000
+_BOOTSTRAP_STREAM = 20_001
 
 
 @dataclass(frozen=True)
@@ -53,30 +87,70 @@ class TimingSettings(Settings):
     """Settings of the computation-time study (spec section 8)."""
 
     gp_sizes: tuple[int, ...] = setting(
-        (10, 25, 50, 100, 150, 200, 250, 300, 350),
-        "training-set sizes of the exact GPs, points (random nested subsets of the train split)",
+        (10, 25, 50, 100, 200, 350, 500),
+        "training-set sizes of the exact GPs, points, increasing (random nested subsets of "
+        "the train split)",
     )
     sparse_sizes: tuple[int, ...] = setting(
-        (700, 1400, 0), "training-set sizes of the sparse GPs, points (0 = the whole train split)"
+        (0,), "training-set sizes of the sparse GPs, points (0 = the whole train split)"
+    )
+    formulations: tuple[str, ...] = setting(
+        FORMULATIONS,
+        "learned-mean formulations timed: exact (inlined in the NLP) and/or linearized",
     )
     steps: int = setting(
-        400, "closed-loop steps per run from start-up (400 = the whole 50 d closed loop)"
+        20, "timed closed-loop steps per model and formulation (from the band start)"
+    )
+    warmup: int = setting(
+        3, "closed-loop steps run before the timed ones and not timed (the cold start)"
+    )
+    clock: str = setting(
+        "cpu", "step time used for the medians and the crossover: cpu (process time) or wall"
+    )
+    jit: bool = setting(
+        False,
+        "compile the study's controllers with the C compiler (compile time grows with the "
+        "GP size: minutes for hundreds of points)",
+    )
+    gp_hyperparameters: str = setting(
+        "case-study",
+        "hyperparameters of the study's exact GPs: case-study (those of run_dir/gp, fixed; "
+        "the GP is only conditioned on each subset) or fit (maximum marginal likelihood "
+        "per subset)",
     )
     gp_restarts: int = setting(
         0,
-        "optimizer restarts of the study's exact GPs (the case-study GP uses "
-        "training.gp_restarts); the step cost depends on n, not on the local optimum",
+        "optimizer restarts of the study's exact GPs with gp_hyperparameters = fit; the step "
+        "cost depends on n, not on the local optimum",
     )
     bnn: bool = setting(True, "also time the stochastic MPC with the trained BNN (run_dir/bnn)")
+    bootstrap: int = setting(
+        2000, "bootstrap resamples of the step times (intervals of medians and crossovers)"
+    )
+    confidence: float = setting(0.95, "confidence level of the bootstrap intervals")
 
     def validate(self) -> None:
         for n in self.gp_sizes:
             check_int("gp_sizes entry", n, minimum=2)
+        if any(b <= a for a, b in zip(self.gp_sizes, self.gp_sizes[1:], strict=False)):
+            raise ValueError(f"gp_sizes must be strictly increasing, got {list(self.gp_sizes)}")
         for n in self.sparse_sizes:
             if check_int("sparse_sizes entry", n, minimum=0) == 1:
                 raise ValueError("sparse_sizes entries must be 0 (all points) or >= 2, got 1")
-        check_int("steps", self.steps, minimum=1)
+        if not self.formulations or len(set(self.formulations)) != len(self.formulations):
+            raise ValueError(
+                f"formulations must name exact and/or linearized once each, got "
+                f"{list(self.formulations)}"
+            )
+        for f in self.formulations:
+            check_choice("formulations entry", f, FORMULATIONS)
+        check_int("steps", self.steps, minimum=3)
+        check_int("warmup", self.warmup, minimum=0)
+        check_choice("clock", self.clock, CLOCKS)
+        check_choice("gp_hyperparameters", self.gp_hyperparameters, GP_HYPERPARAMETERS)
         check_int("gp_restarts", self.gp_restarts, minimum=0)
+        check_int("bootstrap", self.bootstrap, minimum=100)
+        check_probability("confidence", self.confidence)
         if not self.gp_sizes and not self.sparse_sizes and not self.bnn:
             raise ValueError("the timing study needs gp_sizes, sparse_sizes or bnn")
 
@@ -87,9 +161,18 @@ def _closed_loop_settings(config: CaseStudyConfig, controller: str, steps: int):
 
 
 def _fit_bundle(
-    kind: str, X: np.ndarray, Y: np.ndarray, config: CaseStudyConfig
+    kind: str,
+    X: np.ndarray,
+    Y: np.ndarray,
+    config: CaseStudyConfig,
+    hyperparameters: Sequence[Mapping[str, Any]] | None = None,
 ) -> tuple[IndependentOutputs, float]:
-    """One ``kind`` model per output on (X, Y); returns the bundle and the fit time (s)."""
+    """One ``kind`` model per output on (X, Y); returns the bundle and the fit time (s).
+
+    ``hyperparameters`` (exact GPs only): per output, ``lengthscales`` and
+    ``signal_variance`` (standardized units) to keep fixed; the GP is then only
+    conditioned on the data. Without them they maximize the marginal likelihood.
+    """
     from bayesmpc.experiments.train import OUTPUTS, make_regressor
     from bayesmpc.learning.gp import ExactGP
     from bayesmpc.learning.multi_output import IndependentOutputs
@@ -99,10 +182,18 @@ def _fit_bundle(
     tic = time.perf_counter()
     for j in range(len(OUTPUTS)):
         if kind == "gp":  # exactly the given points: no distance subset
+            fixed = {}
+            if hyperparameters is not None:
+                fixed = {
+                    "optimize": False,
+                    "initial_lengthscales": hyperparameters[j]["lengthscales"],
+                    "initial_signal_variance": hyperparameters[j]["signal_variance"],
+                }
             model = ExactGP(
                 noise_variance=s.gp_noise_variance[j],
                 n_restarts=config.timing.gp_restarts,
                 seed=s.seed,
+                **fixed,
             )
         else:
             model = make_regressor(kind, j, s)
@@ -113,7 +204,11 @@ def _fit_bundle(
 def timed_closed_loop(
     kind: str, bundle: IndependentOutputs, config: CaseStudyConfig, seed: int, steps: int
 ) -> dict[str, Any]:
-    """Build ``smpc-<kind>`` on ``bundle`` and run it; the timing summary of the run."""
+    """Build ``smpc-<kind>`` on ``bundle`` and run the whole closed loop from start-up.
+
+    The closed-loop settings as they are (not the study's window or formulations); the
+    timing summary of the run. For benchmarks that time a whole closed loop.
+    """
     from bayesmpc.experiments.closed_loop import build_controller, run_episode
 
     name = f"smpc-{kind}"
@@ -132,12 +227,86 @@ def timed_closed_loop(
     }
 
 
-def run_task(task: dict[str, Any]) -> dict[str, Any]:
-    """One entry of the study (also the worker function): fit or load, then time.
+# -- the timed window -----------------------------------------------------------------------
+def window_start(config: CaseStudyConfig) -> int:
+    """Index of the first closed-loop step of the study's window (the band start)."""
+    return round(config.wwtp.funnel.start_time / config.wwtp.dt)
 
-    ``task``: ``group`` ("gp", "sparse_gp" or "bnn"), ``config`` (plain dict),
-    ``seed``, ``steps``, ``requested`` (size asked for), and either ``X``/``Y`` (the
-    training subset) or ``model_dir`` (a saved bundle to reuse).
+
+def study_controller(
+    kind: str, bundle: IndependentOutputs, config: CaseStudyConfig, learned_mean: str
+) -> tuple[MPC, dict[str, float]]:
+    """``smpc-<kind>`` on ``bundle`` with ``learned_mean``, as the study builds it.
+
+    The closed-loop settings with ``timing.jit``; returns the controller and its build
+    times (s): ``{"build_s": wall, "build_cpu_s": CPU}``.
+    """
+    from bayesmpc.experiments.closed_loop import build_controller
+
+    check_choice("learned_mean", learned_mean, FORMULATIONS)
+    name = f"smpc-{kind}"
+    cl = config.closed_loop.replace(
+        controllers=(name,), learned_mean=learned_mean, jit=config.timing.jit
+    )
+    tic, cpu = time.perf_counter(), time.process_time()
+    controller = build_controller(name, {kind: bundle}, config.wwtp, cl)
+    return controller, {
+        "build_s": time.perf_counter() - tic,
+        "build_cpu_s": time.process_time() - cpu,
+    }
+
+
+def timed_window(controller: MPC, config: CaseStudyConfig, seed: int) -> dict[str, Any]:
+    """Run the study's window (module doc) with ``controller``; its per-step times.
+
+    Returns ``{"cpu_ms": [...], "wall_ms": [...]}`` over the ``timing.steps`` timed
+    steps, and over those steps ``iterations`` (solver iterations, mean),
+    ``fallbacks`` (real-time-iteration steps re-solved by IPOPT) and ``failures``
+    (failed solves).
+    """
+    from bayesmpc.experiments.case_study import plant_step
+    from bayesmpc.experiments.closed_loop import realization
+
+    t_cfg, wwtp = config.timing, config.wwtp
+    k0, total = window_start(config), t_cfg.warmup + t_cfg.steps
+    influent, noise = realization(wwtp, seed, 0, k0 + total)
+    plant = plant_step(wwtp)
+    controller.reset()
+    if controller.disturbance is not None:  # the measured history it would hold at k0
+        for k in range(max(k0 - config.closed_loop.forecast.window, 0), k0):
+            controller.disturbance.observe(k * wwtp.dt, np.array([influent(k * wwtp.dt)]))
+    x = np.array(wwtp.x_ref, dtype=float)
+    cpu, wall, iters = np.zeros(total), np.zeros(total), np.zeros(total)
+    fallback, failed = np.zeros(total, bool), np.zeros(total, bool)
+    for i, k in enumerate(range(k0, k0 + total)):
+        t = k * wwtp.dt
+        p = np.array([influent(t)])
+        c0, w0 = time.process_time(), time.perf_counter()
+        u = controller.make_step(x, p, t)
+        cpu[i], wall[i] = time.process_time() - c0, time.perf_counter() - w0
+        st = controller.stats
+        iters[i], fallback[i], failed[i] = st.iterations, st.solver_fallback, not st.success
+        x = np.maximum(np.array(plant(x, u, p)).ravel() + noise[k], 0.0)
+    timed = slice(t_cfg.warmup, None)
+    return {
+        "cpu_ms": (cpu[timed] * 1e3).tolist(),
+        "wall_ms": (wall[timed] * 1e3).tolist(),
+        "iterations": float(np.mean(iters[timed])),
+        "fallbacks": int(np.sum(fallback[timed])),
+        "failures": int(np.sum(failed[timed])),
+    }
+
+
+def run_task(task: dict[str, Any]) -> dict[str, Any]:
+    """One model of the study (also the worker function): fit or load, then time it in
+    every formulation.
+
+    ``task``: ``group`` ("gp", "sparse_gp" or "bnn"), ``order``, ``config`` (plain
+    dict), ``seed``, ``requested`` (size asked for), and either ``X``/``Y`` (the
+    training subset, with optional fixed GP ``hyperparameters``, see
+    :func:`_fit_bundle`) or ``model_dir`` (a saved bundle to reuse) with ``n_points``.
+    Returns ``{"group", "order", "entry"}``; ``entry["formulations"][f]`` holds the
+    build time (s) and the :func:`timed_window` of formulation ``f``.
     """
     from bayesmpc.experiments.config import CaseStudyConfig
     from bayesmpc.learning.multi_output import IndependentOutputs
@@ -150,33 +319,19 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         n_points = int(task["n_points"])
     else:
         X, Y = np.asarray(task["X"]), np.asarray(task["Y"])
-        bundle, fit_s = _fit_bundle(kind, X, Y, config)
+        bundle, fit_s = _fit_bundle(kind, X, Y, config, task.get("hyperparameters"))
         n_points = int(X.shape[0])
+    timed = {}
+    for formulation in config.timing.formulations:
+        controller, build = study_controller(kind, bundle, config, formulation)
+        timed[formulation] = {**build, **timed_window(controller, config, task["seed"])}
     entry = {
         "n_points": n_points,
         "requested_points": task["requested"],
         "fit_s": fit_s,
         "reused_model": bool(task.get("model_dir")),
-        "reused_run": False,
-    }
-    entry.update(timed_closed_loop(kind, bundle, config, task["seed"], task["steps"]))
-    return {"group": task["group"], "order": task["order"], "entry": entry}
-
-
-def _reused_entry(task: dict[str, Any], run: Mapping[str, Any]) -> dict[str, Any]:
-    """A study entry from an existing closed-loop summary (``run_episode`` keys)."""
-    entry = {
-        "n_points": int(task["n_points"]),
-        "requested_points": task["requested"],
-        "fit_s": _saved_fit_seconds(Path(task["model_dir"])),
-        "reused_model": True,
-        "total_s": run["total_time_s"],
-        "median_step_ms": run["median_step_ms"],
-        "p90_step_ms": run["p90_step_ms"],
-        "build_s": None,
-        "violations": run["violations"],
-        "failures": run["failures"],
-        "reused_run": True,
+        "fixed_hyperparameters": task.get("hyperparameters") is not None,
+        "formulations": timed,
     }
     return {"group": task["group"], "order": task["order"], "entry": entry}
 
@@ -206,6 +361,26 @@ def _reusable_sparse(run_dir: Path, config: CaseStudyConfig, n_train: int) -> Pa
     return folder
 
 
+def case_study_hyperparameters(run_dir: Path) -> list[dict[str, Any]]:
+    """Per output, the lengthscales and signal variance of the case-study GP (``run_dir/gp``)."""
+    from bayesmpc.experiments.train import OUTPUTS
+
+    path = run_dir / "gp" / "summary.json"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no trained GP summary {path}: train the GP (`bayesmpc train --model gp`) or set "
+            'timing.gp_hyperparameters = "fit"'
+        )
+    outputs = read_json(path)["outputs"]
+    return [
+        {
+            "lengthscales": list(outputs[o]["lengthscales"]),
+            "signal_variance": float(outputs[o]["signal_variance"]),
+        }
+        for o in OUTPUTS
+    ]
+
+
 def _bnn_points(run_dir: Path) -> int | None:
     summary = run_dir / "bnn" / "summary.json"
     return int(read_json(summary)["n_train_points"]) if summary.is_file() else None
@@ -214,9 +389,10 @@ def _bnn_points(run_dir: Path) -> int | None:
 def plan_tasks(
     run_dir: Path, config: CaseStudyConfig, seed: int
 ) -> tuple[list[dict[str, Any]], int]:
-    """Every closed loop of the study as a picklable task dict, in measurement order.
+    """Every model of the study as a picklable task dict, in measurement order.
 
-    Returns the tasks and the size of the training split.
+    Returns the tasks and the size of the training split. Exact-GP sizes above the
+    training split are left out.
     """
     from bayesmpc.experiments.train import training_arrays
 
@@ -226,13 +402,13 @@ def plan_tasks(
     if n_train < 2:
         raise ValueError(f"the training split of {run_dir} has {n_train} point(s); need >= 2")
     perm = np.random.default_rng([seed, _SUBSET_STREAM]).permutation(n_train)
-    base = {"config": config.to_dict(), "seed": seed, "steps": t.steps}
+    base = {"config": config.to_dict(), "seed": seed}
+    hyper = case_study_hyperparameters(run_dir) if t.gp_hyperparameters == "case-study" else None
     tasks: list[dict[str, Any]] = []
-    for order, n in enumerate(t.gp_sizes):
-        idx = np.sort(perm[: min(n, n_train)])
-        tasks.append(
-            {**base, "group": "gp", "order": order, "requested": n, "X": X[idx], "Y": Y[idx]}
-        )
+    for order, n in enumerate(s for s in t.gp_sizes if s <= n_train):
+        idx = np.sort(perm[:n])
+        task = {**base, "group": "gp", "order": order, "requested": n, "X": X[idx], "Y": Y[idx]}
+        tasks.append({**task, "hyperparameters": hyper} if hyper is not None else task)
     reuse = _reusable_sparse(run_dir, config, n_train)
     for order, n in enumerate(t.sparse_sizes):
         task = {**base, "group": "sparse_gp", "order": order, "requested": n}
@@ -265,7 +441,7 @@ def plan_tasks(
 def _run_tasks(tasks: list[dict[str, Any]], jobs: int, progress: bool) -> list[dict[str, Any]]:
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(tasks), desc="timing study", unit="closed loop", disable=not progress)
+    bar = tqdm(total=len(tasks), desc="timing study", unit="model", disable=not progress)
     results = []
     try:
         if jobs == 1:
@@ -283,67 +459,117 @@ def _run_tasks(tasks: list[dict[str, Any]], jobs: int, progress: bool) -> list[d
     return results
 
 
+def summarize(
+    groups: Mapping[str, list[dict[str, Any]]], settings: TimingSettings, seed: int
+) -> dict[str, Any]:
+    """Add the step-time statistics to every entry; returns the crossovers per formulation.
+
+    Every ``entry["formulations"][f]`` gets ``median_step_ms``, ``interval_ms`` (the
+    bootstrap interval of the median), ``q25_ms``, ``q75_ms``, ``p90_step_ms`` and
+    ``mean_step_ms`` of the ``settings.clock`` times, and ``median_wall_ms``. The
+    crossover of formulation ``f`` is :func:`~bayesmpc.experiments.crossover.
+    bootstrap_crossover` of the exact GPs against the BNN (``None`` without both).
+    Seeded by ``seed``: the same step times give the same intervals.
+    """
+    from bayesmpc.experiments.crossover import bootstrap_crossover, median_summary
+
+    key = f"{settings.clock}_ms"
+    for g, group in enumerate(GROUPS):
+        for order, entry in enumerate(groups.get(group, [])):
+            for f, formulation in enumerate(settings.formulations):
+                r = entry["formulations"][formulation]
+                rng = np.random.default_rng([seed, _BOOTSTRAP_STREAM, g, order, f])
+                s = median_summary(r[key], settings.bootstrap, settings.confidence, rng)
+                r.update(
+                    median_step_ms=s["median"],
+                    interval_ms=s["interval"],
+                    q25_ms=s["q25"],
+                    q75_ms=s["q75"],
+                    p90_step_ms=s["p90"],
+                    mean_step_ms=s["mean"],
+                    median_wall_ms=float(np.median(r["wall_ms"])),
+                )
+    crossovers: dict[str, Any] = {}
+    gp, bnn = groups.get("gp", []), (groups.get("bnn") or [None])[0]
+    for f, formulation in enumerate(settings.formulations):
+        if not gp or bnn is None:
+            crossovers[formulation] = None
+            continue
+        rng = np.random.default_rng([seed, _BOOTSTRAP_STREAM, len(GROUPS), f])
+        crossovers[formulation] = {
+            "reference": "bnn",
+            **bootstrap_crossover(
+                [e["n_points"] for e in gp],
+                [e["formulations"][formulation][key] for e in gp],
+                bnn["formulations"][formulation][key],
+                settings.bootstrap,
+                settings.confidence,
+                rng,
+            ),
+        }
+    return crossovers
+
+
 def timing_study(
     run_dir: str | os.PathLike,
     config: CaseStudyConfig,
     seed: int = 0,
     progress: bool = True,
     jobs: int = 1,
-    bnn_run: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the study of the module doc; writes ``run_dir/timing.json`` and the figure.
 
-    ``bnn_run``: the summary of an ``smpc-bnn`` closed loop that *is* the study's BNN
-    run (same BNN, settings, seed and number of steps, e.g. from the closed-loop
-    comparison); it is reused instead of running that closed loop again.
-
-    Returns ``{"gp": [entry...], "sparse_gp": [entry...], "bnn": entry | None, ...}``
-    where an entry has ``n_points``, ``total_s`` (s), ``median_step_ms``,
-    ``p90_step_ms`` (ms), ``fit_s`` (s) and ``build_s`` (s, building the controller;
-    ``None`` for a reused run).
+    Returns ``{"gp": [entry...], "sparse_gp": [entry...], "bnn": entry | None,
+    "crossover": {formulation: ...}, ...}``: an entry has ``n_points``, ``fit_s`` (s)
+    and ``formulations`` (see :func:`run_task` and :func:`summarize`).
     """
+    from bayesmpc.report.timing_figure import save_timing_figure
+
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise NotADirectoryError(f"run_dir {run_dir} is not a directory")
     jobs = check_int("jobs", jobs, minimum=1)
     tic = time.perf_counter()
     tasks, n_train = plan_tasks(run_dir, config, seed)
-    reused = []
-    if bnn_run is not None:
-        if int(bnn_run.get("n_steps", config.timing.steps)) != config.timing.steps:
-            raise ValueError(
-                f"bnn_run has {bnn_run.get('n_steps')} steps, the study {config.timing.steps}"
-            )
-        bnn_task = next((t for t in tasks if t["group"] == "bnn"), None)
-        if bnn_task is not None:
-            tasks.remove(bnn_task)
-            reused.append(_reused_entry(bnn_task, bnn_run))
-    done = [*reused, *_run_tasks(tasks, jobs, progress)]
-    groups: dict[str, list[dict[str, Any]]] = {"gp": [], "sparse_gp": [], "bnn": []}
+    done = _run_tasks(tasks, jobs, progress)
+    groups: dict[str, list[dict[str, Any]]] = {g: [] for g in GROUPS}
     for r in sorted(done, key=lambda r: (r["group"], r["order"])):
         groups[r["group"]].append(r["entry"])
-    t = config.timing
+    t, wwtp = config.timing, config.wwtp
+    crossover = summarize(groups, t, seed)
+    k0 = window_start(config)
     result = {
         "settings": t.to_dict(),
         "seed": seed,
         "controller": "smpc (stochastic MPC, chance-constrained band)",
-        "steps": t.steps,
-        "days": t.steps * config.wwtp.dt,
+        "solver": config.closed_loop.solver,
         "horizon": config.closed_loop.horizon,
-        "band_start_d": config.wwtp.funnel.start_time,
+        "formulations": list(t.formulations),
+        "clock": t.clock,
+        "jit": t.jit,
+        "window": {
+            "start_step": k0,
+            "start_d": k0 * wwtp.dt,
+            "warmup_steps": t.warmup,
+            "timed_steps": t.steps,
+            "initial_state": list(wwtp.x_ref),
+        },
         "n_train": n_train,
+        "skipped_gp_sizes": [n for n in t.gp_sizes if n > n_train],
         "sparse_n_inducing": config.training.sparse_n_inducing,
         "jobs": jobs,
         "gp": groups["gp"],
         "sparse_gp": groups["sparse_gp"],
         "bnn": groups["bnn"][0] if groups["bnn"] else None,
+        "crossover": crossover,
         "units": {
-            "total_s": "s",
+            "cpu_ms": "ms",
+            "wall_ms": "ms",
             "median_step_ms": "ms",
-            "p90_step_ms": "ms",
             "fit_s": "s",
             "build_s": "s",
             "n_points": "training points",
+            "crossover size": "training points",
         },
         "wall_s": time.perf_counter() - tic,
     }
@@ -352,78 +578,27 @@ def timing_study(
     return result
 
 
-# -- figure ---------------------------------------------------------------------------------
-def save_timing_figure(result: dict[str, Any], stem: str | os.PathLike) -> list[Path]:
-    """Total solver time of the closed loop versus training points (log x); PNG and SVG.
+def results_summary(result: Mapping[str, Any]) -> dict[str, Any]:
+    """The study's part of ``results.json``: per model and formulation the median step
+    time and its interval (ms), and the crossovers (see ``docs/results-schema.md``)."""
 
-    The y axis is logarithmic when the times span more than a factor of 20.
-    """
-    from bayesmpc.report.figures import save_figure, styled_figure
+    def short(entry: Mapping[str, Any]) -> dict[str, Any]:
+        runs = entry["formulations"]
+        return {
+            "n_points": entry["n_points"],
+            "median_step_ms": {f: r["median_step_ms"] for f, r in runs.items()},
+            "interval_ms": {f: r["interval_ms"] for f, r in runs.items()},
+        }
 
-    fig, ax = styled_figure(figsize=(7.0, 4.6))
-    times = []
-    for group, label, style in (
-        ("gp", "exact GP (random subsets)", {"marker": "o", "color": "C0"}),
-        (
-            "sparse_gp",
-            f"sparse GP ({result['sparse_n_inducing']} inducing points)",
-            {"marker": "s", "color": "C2"},
-        ),
-    ):
-        entries = sorted(result[group], key=lambda e: e["n_points"])
-        if entries:
-            times += [e["total_s"] for e in entries]
-            ax.plot(
-                [e["n_points"] for e in entries],
-                [e["total_s"] for e in entries],
-                lw=1.5,
-                label=label,
-                **style,
-            )
-    bnn = result.get("bnn")
-    if bnn:
-        times.append(bnn["total_s"])
-        ax.axhline(
-            bnn["total_s"],
-            color="C3",
-            ls="--",
-            lw=1.5,
-            label=f"BNN (PBP, trained on {bnn['n_points']} points; independent of n)",
-        )
-    from matplotlib.ticker import FixedLocator, FuncFormatter, LogLocator, NullFormatter
-
-    plain = FuncFormatter(lambda v, _pos: f"{v:g}")
-    ax.set_xscale("log")
-    sizes = sorted({e["n_points"] for g in ("gp", "sparse_gp") for e in result[g]})
-    if sizes:
-        ax.xaxis.set_major_locator(FixedLocator(_spread(sizes)))
-        ax.xaxis.set_minor_locator(FixedLocator(sizes))
-        ax.xaxis.set_major_formatter(plain)
-        ax.xaxis.set_minor_formatter(NullFormatter())
-    positive = [t for t in times if t > 0]
-    if positive and max(positive) / min(positive) > 20:
-        ax.set_yscale("log")
-        ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
-        ax.yaxis.set_major_formatter(plain)
-        ax.yaxis.set_minor_formatter(NullFormatter())
-        ax.set_ylabel("total solver time of the closed loop [s] (log scale)")
-    else:
-        ax.set_ylim(bottom=0)
-        ax.set_ylabel("total solver time of the closed loop [s]")
-    ax.set_xlabel("training points n of the learned model (log scale)")
-    ax.set_title(
-        f"Stochastic MPC: {result['steps']} steps ({result['days']:g} d), "
-        f"horizon N = {result['horizon']}",
-        fontsize=10,
-    )
-    fig.legend(loc="outside lower center", ncol=2, fontsize=9)
-    return save_figure(fig, stem)
-
-
-def _spread(values: list[int], min_decades: float = 0.11) -> list[int]:
-    """The values to label on a log axis: each at least ``min_decades`` from the last."""
-    kept: list[int] = []
-    for v in values:
-        if v > 0 and (not kept or np.log10(v) - np.log10(kept[-1]) >= min_decades):
-            kept.append(v)
-    return kept
+    crossover = {
+        f: None if c is None else {k: c[k] for k in ("status", "size", "interval")}
+        for f, c in result["crossover"].items()
+    }
+    return {
+        "formulations": list(result["formulations"]),
+        "clock": result["clock"],
+        "gp": [short(e) for e in result["gp"]],
+        "sparse_gp": [short(e) for e in result["sparse_gp"]],
+        "bnn": short(result["bnn"]) if result.get("bnn") else None,
+        "crossover": crossover,
+    }

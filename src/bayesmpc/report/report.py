@@ -56,9 +56,11 @@ FIGURE_CAPTIONS = {
         "X with the band (grey), a zoom on the lower edge, and the flow rate F."
     ),
     "timing": (
-        "Computation-time study: total solver time of the stochastic-MPC closed loop against "
-        "the number of training points of the learned model (log scale); the BNN's cost, "
-        "which does not grow with the data, is the dashed line."
+        "Computation-time study: median step time of the stochastic MPC (bars: bootstrap "
+        "interval of the median) against the training points of the exact GP (log-log), in "
+        "each formulation of the learned mean, with the sparse GP and the BNN (dashed, its "
+        "interval shaded) as references, and the crossover with the BNN (dash-dotted, its "
+        "bootstrap interval shaded)."
     ),
 }
 SECTION_FIGURES = {
@@ -171,7 +173,9 @@ def _setup(results: Mapping[str, Any], quick: bool) -> list[Block]:
         items.append(
             f"Computation-time study: exact GPs on {', '.join(map(str, tm['gp_sizes']))} points, "
             f"sparse GPs on {', '.join(str(s) if s else 'all' for s in tm['sparse_sizes'])} "
-            f"points, {tm['steps']} closed-loop steps each."
+            f"points and the BNN, each with the learned mean {' and '.join(tm['formulations'])}; "
+            f"{tm['steps']} timed steps each (after {tm['warmup']} untimed) from the band start, "
+            f"{tm['clock']} time, {'with' if tm['jit'] else 'without'} JIT."
         )
     blocks: list[Block] = [("h2", "Setup"), ("ul", items)]
     if quick:
@@ -482,46 +486,82 @@ def _closed_loop_table(cl: Mapping[str, Any]) -> Table:
     )
 
 
-def _timing_row(label: str, e: Mapping[str, Any]) -> list[str]:
+def _formulation_cells(run: Mapping[str, Any]) -> list[str]:
+    lo, hi = run["interval_ms"]
+    slow = run.get("fallbacks", 0) + run.get("failures", 0)
     return [
-        label,
-        str(e["n_points"]),
-        _fixed(e.get("fit_s"), 1),
-        _fixed(e.get("build_s"), 1),
-        _fixed(e["total_s"]),
-        _fixed(e["median_step_ms"]),
-        _fixed(e.get("p90_step_ms")),
-        fmt(e.get("violations")),
-        fmt(e.get("failures")),
+        _fixed(run.get("build_s"), 1),
+        f"{run['median_step_ms']:.1f} [{lo:.1f}, {hi:.1f}]",
+        f"{run['q25_ms']:.1f}–{run['q75_ms']:.1f}",
+        str(slow),
     ]
 
 
 def _timing_table(timing: Mapping[str, Any]) -> Table:
+    forms = list(timing.get("formulations", []))
     rows = []
-    for group, label in (("gp", "exact GP"), ("sparse_gp", "sparse GP")):
-        for e in sorted(timing.get(group, []), key=lambda e: e["n_points"]):
-            rows.append(_timing_row(label, e))
-    bnn = timing.get("bnn")
-    if bnn:
-        rows.append(_timing_row("BNN", bnn))
+    entries = [
+        *(("exact GP", e) for e in sorted(timing.get("gp", []), key=lambda e: e["n_points"])),
+        *(("sparse GP", e) for e in timing.get("sparse_gp", [])),
+        *([("BNN", timing["bnn"])] if timing.get("bnn") else []),
+    ]
+    for label, e in entries:
+        cells = [label, str(e["n_points"]), _fixed(e.get("fit_s"), 1)]
+        for f in forms:
+            cells += _formulation_cells(e["formulations"][f])
+        rows.append(cells)
+    header = ["model", "points", "fit [s]"]
+    for f in forms:
+        header += [
+            f"{f}: build [s]",
+            f"{f}: median [ms] [interval]",
+            f"{f}: quartiles [ms]",
+            f"{f}: fallbacks + failures",
+        ]
+    w = timing.get("window", {})
+    conf = timing.get("settings", {}).get("confidence", 0.95)
     return Table(
-        f"Stochastic MPC over {timing.get('steps')} steps with models trained on growing data: "
-        "training points, fit time (both outputs), build time (constructing and compiling the "
-        "controller, once; – = reused), solver time in total and per step, band violations "
-        "and failed solves (steps)",
-        [
-            "model",
-            "points",
-            "fit [s]",
-            "build [s]",
-            "solver total [s]",
-            "median [ms]",
-            "p90 [ms]",
-            "violations",
-            "failed",
-        ],
+        f"Stochastic MPC per formulation of the learned mean: {timing.get('clock', 'cpu')} time "
+        f"of the controller's step over {w.get('timed_steps')} steps from t = "
+        f"{w.get('start_d', 0):g} d (median, its {conf:.0%} bootstrap interval, quartiles); "
+        "fit time (both outputs; – = the trained model), build time (constructing the "
+        "controller, once) and the timed steps re-solved by IPOPT or failed",
+        header,
         rows,
-        [False, True, True, True, True, True, True, True, True],
+        [False, True, True, *([True, True, True, True] * len(forms))],
+    )
+
+
+def _crossover_cells(c: Mapping[str, Any] | None, sizes: Sequence[int]) -> list[str]:
+    if not c:
+        return ["–", "–", "–"]
+    lo, hi = c["interval"]
+    first, last = (min(sizes), max(sizes)) if sizes else (0, 0)
+    lo_s = f"{lo:.0f}" if lo is not None else f"< {first}"
+    hi_s = f"{hi:.0f}" if hi is not None else f"> {last}"
+    size = {
+        "crossed": f"{c['size']:.0f}" if c.get("size") is not None else "–",
+        "above-at-every-size": f"< {first}",
+        "not-within-sizes": f"> {last}",
+    }[c["status"]]
+    return [size, f"[{lo_s}, {hi_s}]", f"{c['fraction']['crossed']:.0%}"]
+
+
+def _crossover_table(timing: Mapping[str, Any]) -> Table | None:
+    crossover = timing.get("crossover") or {}
+    if not any(crossover.values()):
+        return None
+    sizes = [e["n_points"] for e in timing.get("gp", [])]
+    conf = timing.get("settings", {}).get("confidence", 0.95)
+    rows = [[f, *_crossover_cells(c, sizes)] for f, c in crossover.items()]
+    return Table(
+        "Crossover with the BNN: the number of exact-GP training points from which on the "
+        "GP's median step costs more than the BNN's (interpolated in log-log scale), its "
+        f"{conf:.0%} bootstrap interval over the step times, and the share of bootstrap "
+        "replicates that cross within the sizes measured",
+        ["learned mean", "crossover n", "interval", "replicates crossing"],
+        rows,
+        [False, True, True, True],
     )
 
 
@@ -645,84 +685,107 @@ def _ratio_words(a: float, b: float) -> str:
     return f"{abs(r - 1) * 100:.0f} % {'higher' if r > 1 else 'lower'}"
 
 
+def _crossover_words(c: Mapping[str, Any] | None, gp: Sequence[Mapping[str, Any]]) -> str:
+    """How the exact GP compares with the BNN, with the crossover and its interval."""
+    if not c:
+        return ""
+    first, last = gp[0]["n_points"], gp[-1]["n_points"]
+    if c["status"] == "above-at-every-size":
+        return f"the exact GP costs more than the BNN at every size measured (from {first} points)"
+    if c["status"] == "not-within-sizes":
+        return f"the exact GP stays cheaper than the BNN up to {last} points: no crossover within the sizes measured"
+    lo, hi = c["interval"]
+    lo_s = f"{lo:.0f}" if lo is not None else f"below {first}"
+    hi_s = f"{hi:.0f}" if hi is not None else f"beyond {last}"
+    conf = c.get("confidence", 0.95)
+    return (
+        f"the exact GP costs more than the BNN from n ≈ {c['size']:.0f} training points on "
+        f"({conf:.0%} bootstrap interval {lo_s}–{hi_s})"
+    )
+
+
+def _monotone_words(gp: Sequence[Mapping[str, Any]], f: str) -> str | None:
+    """A note where the GP's median step does not grow with n (None when it does)."""
+    med = [e["formulations"][f]["median_step_ms"] for e in gp]
+    drops = [
+        f"{a['n_points']} → {b['n_points']}"
+        for a, b, ma, mb in zip(gp, gp[1:], med, med[1:], strict=False)
+        if mb < ma
+    ]
+    if not drops:
+        return None
+    return f"not monotone in n ({_names(drops)} points: the median falls)"
+
+
 def _reading_timing(timing: Mapping[str, Any]) -> list[str]:
     gp = sorted(timing.get("gp", []), key=lambda e: e["n_points"])
     bnn = timing.get("bnn")
     sparse = sorted(timing.get("sparse_gp", []), key=lambda e: e["n_points"])
+    forms = list(timing.get("formulations", []))
+    crossover = timing.get("crossover") or {}
     lines = []
-    if len(gp) >= 2:
-        a, b = gp[0], gp[-1]
-        r = b["total_s"] / max(a["total_s"], 1e-12)
-        trend = "grows" if r > 1.2 else "falls" if r < 1 / 1.2 else "stays about the same"
-        lines.append(
-            f"From {a['n_points']} to {b['n_points']} training points the exact GP's closed-loop "
-            f"solver time {trend}: {a['total_s']:.1f} s → {b['total_s']:.1f} s ({r:.1f}×; median "
-            f"step {a['median_step_ms']:.1f} → {b['median_step_ms']:.1f} ms)."
-        )
-        parts = [
-            f"{label} {a[key]:.1f} s → {b[key]:.1f} s"
-            for key, label in (("fit_s", "fitting"), ("build_s", "building the controller"))
-            if a.get(key) is not None and b.get(key) is not None
-        ]
+    for f in forms:
+        parts = []
+        if len(gp) >= 2:
+            a, b = gp[0]["formulations"][f], gp[-1]["formulations"][f]
+            r = b["median_step_ms"] / max(a["median_step_ms"], 1e-12)
+            parts.append(
+                f"from {gp[0]['n_points']} to {gp[-1]['n_points']} training points the exact "
+                f"GP's median step goes from {a['median_step_ms']:.1f} to "
+                f"{b['median_step_ms']:.1f} ms ({r:.1f}×)"
+            )
+            note = _monotone_words(gp, f)
+            if note:
+                parts.append(f"the curve is {note}")
+        if bnn:
+            rb = bnn["formulations"][f]
+            lo, hi = rb["interval_ms"]
+            parts.append(
+                f"the BNN's takes {rb['median_step_ms']:.1f} ms [{lo:.1f}, {hi:.1f}] whatever the "
+                "data size"
+            )
+        if gp and bnn:
+            parts.append(_crossover_words(crossover.get(f), gp))
         if parts:
-            lines.append(f"The one-off costs grow too: {'; '.join(parts)}.")
-    if bnn and gp:
-        above = [e["n_points"] for e in gp if e["total_s"] > bnn["total_s"]]
-        if not above:
-            cross = f"the exact GP stays cheaper than the BNN up to {gp[-1]['n_points']} points"
-        elif len(above) == len(gp):
-            cross = "the exact GP costs more than the BNN at every size studied"
-        else:
-            cross = (
-                f"the exact GP costs more than the BNN at {_names([str(n) for n in above])} points"
+            lines.append(f"Learned mean {f}: " + "; ".join(parts) + ".")
+    if len(forms) == 2 and bnn and gp:
+        a, b = forms
+        ratio = {
+            label: e["formulations"][a]["median_step_ms"] / e["formulations"][b]["median_step_ms"]
+            for label, e in (
+                ("the BNN", bnn),
+                (f"the exact GP with {gp[-1]['n_points']} points", gp[-1]),
             )
+        }
         lines.append(
-            f"The BNN's cost does not depend on the data size: {bnn['total_s']:.1f} s "
-            f"({bnn['median_step_ms']:.1f} ms per step) after training on {bnn['n_points']} "
-            f"points; {cross}."
-        )
-    if len(sparse) == 1:
-        e = sparse[0]
-        lines.append(
-            f"The sparse GP's cost is set by its inducing points, not the data: {e['total_s']:.1f} s "
-            f"({e['median_step_ms']:.1f} ms per step) with {e['n_points']} training points."
-        )
-    elif sparse:
-        lo, hi = min(e["total_s"] for e in sparse), max(e["total_s"] for e in sparse)
-        lines.append(
-            f"The sparse GP's cost is set by its inducing points, not the data: "
-            f"{lo:.1f}–{hi:.1f} s for {sparse[0]['n_points']}–{sparse[-1]['n_points']} points."
-        )
-    entries = [*(("exact GP", e) for e in gp), *(("sparse GP", e) for e in sparse)]
-    if bnn:
-        entries.append(("BNN", bnn))
-    counts = [e.get("violations") for _, e in entries if e.get("violations") is not None]
-    if counts:
-        many = max(10, 5 * min(counts))
-        poor = [(label, e) for label, e in entries if (e.get("violations") or 0) > many]
-        if poor and len(poor) < len(entries):
-            rest = max(c for c in counts if c <= many)
-            lines.append(
-                "Model quality shows in the band violations of these closed loops: "
-                + ", ".join(f"{lb} with {e['n_points']} points {e['violations']}" for lb, e in poor)
-                + f" steps outside the band; every other run at most {rest}."
-            )
-    failing = [
-        f"{label} with {e['n_points']} points: {e['failures']}"
-        for label, e in entries
-        if e.get("failures")
-    ]
-    if failing:
-        steps = timing.get("steps")
-        lines.append(
-            f"Steps (of {steps}) where the solver did not converge, which inflates the time: "
-            + "; ".join(failing)
+            f"The {a} formulation takes "
+            + " and ".join(f"{r:.1f}× the {b} one's time for {label}" for label, r in ratio.items())
             + "."
         )
-    if lines:
+    for e in sparse:
+        meds = ", ".join(f"{e['formulations'][f]['median_step_ms']:.1f} ms ({f})" for f in forms)
         lines.append(
-            "Times are wall-clock solver times on the machine that ran the stage; other load on "
-            "that machine inflates them."
+            f"The sparse GP's cost is set by its {timing.get('sparse_n_inducing')} inducing points, "
+            f"not the data: {meds} with {e['n_points']} training points."
+        )
+    slow = [
+        f"{label} with {e['n_points']} points ({f}): {r['fallbacks']} re-solved by IPOPT, "
+        f"{r['failures']} failed"
+        for label, group in (("exact GP", gp), ("sparse GP", sparse), ("BNN", [bnn] if bnn else []))
+        for e in group
+        for f, r in e["formulations"].items()
+        if r.get("fallbacks") or r.get("failures")
+    ]
+    if slow:
+        lines.append(
+            "Timed steps the real-time iteration did not solve itself: " + "; ".join(slow) + "."
+        )
+    if lines:
+        clock = "CPU" if timing.get("clock") == "cpu" else "wall-clock"
+        jit = "compiled with JIT" if timing.get("jit") else "in CasADi's virtual machine (no JIT)"
+        lines.append(
+            f"Times are {clock} times of the whole controller step, {jit}, on the machine that "
+            "ran the stage; other load on it inflates them."
         )
     return lines
 
@@ -746,7 +809,7 @@ def _figure_blocks(names: Sequence[str], figures: dict[str, Path]) -> list[Block
 def build_document(out_dir: Path, results: Mapping[str, Any], quick: bool) -> list[Block]:
     """The report as a list of blocks (rendered to HTML and Markdown)."""
     timing_path = out_dir / "timing.json"
-    timing = read_json(timing_path) if timing_path.is_file() else dict(results.get("timing", {}))
+    timing = read_json(timing_path) if timing_path.is_file() else {}
     metrics = results.get("metrics", {})
     cl = results.get("closed_loop", {})
     figures = _figures(out_dir)
@@ -786,7 +849,11 @@ def build_document(out_dir: Path, results: Mapping[str, Any], quick: bool) -> li
         blocks += _figure_blocks(SECTION_FIGURES["trust"], figures)
     blocks += [("h2", "Closed-loop comparison"), ("table", _closed_loop_table(cl))]
     blocks += _figure_blocks(SECTION_FIGURES["closed_loop"], figures)
-    blocks += [("h2", "Computation-time study"), ("table", _timing_table(timing))]
+    if timing:
+        blocks += [("h2", "Computation-time study"), ("table", _timing_table(timing))]
+        crossover = _crossover_table(timing)
+        if crossover is not None:
+            blocks.append(("table", crossover))
     blocks += _figure_blocks(SECTION_FIGURES["timing"], figures)
     if figures:
         blocks += [("h2", "Other figures"), *_figure_blocks(list(figures), figures)]
