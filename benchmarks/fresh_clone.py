@@ -5,13 +5,16 @@ its own fresh venv: (1) ``pip install -e . && bayesmpc reproduce --out runs/defa
 (2) ``pip install -e '.[test]' && python -m pytest -q``, one after the other, each with an
 empty cache folder (``XDG_CACHE_HOME``), as on a new machine. Records the
 wall times, exit codes, the per-stage seconds of ``results.json`` and pytest's summary
-line in ``benchmarks/results/fresh_clone.json``. Run:
+line in ``benchmarks/results/fresh_clone.json``, with the computation-time study's
+medians and crossovers from the main job's ``results.json`` and the machine's load
+average before and after. Takes about 5 min on 2 cores. Run:
 
     python benchmarks/fresh_clone.py
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -33,11 +36,19 @@ def _timed(cmd: str, cwd: Path, env: dict[str, str]) -> tuple[int, float, str]:
     return proc.returncode, time.perf_counter() - tic, proc.stdout + proc.stderr
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.parse_args(argv)
     head = subprocess.run(
         ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
     ).stdout.strip()
-    out: dict = {"command": "python benchmarks/fresh_clone.py", "commit": head}
+    out: dict = {
+        "command": "python benchmarks/fresh_clone.py",
+        "commit": head,
+        "load_average_at_start": os.getloadavg(),
+    }
     with tempfile.TemporaryDirectory(prefix="bayesmpc-fresh-") as tmp:
         for key, install, run in (
             ("main_job", "pip install -q -e .", "bayesmpc reproduce --out runs/default --quiet"),
@@ -61,10 +72,14 @@ def main() -> int:
             }
             results = clone / "runs" / "default" / "results.json"
             if results.is_file():
-                stages = json.loads(results.read_text()).get("stages", {})
+                data = json.loads(results.read_text())
                 entry["stage_seconds"] = {
-                    k: v.get("seconds") for k, v in stages.items() if isinstance(v, dict)
+                    k: v.get("seconds")
+                    for k, v in data.get("stages", {}).items()
+                    if isinstance(v, dict)
                 }
+                if "timing" in data:
+                    entry["timing"] = data["timing"]
             out[key] = entry
             print(f"{key}: exit {entry['exit_code']}, install {t_i:.0f} s, run {t_r:.0f} s")
     out["machine"] = platform.platform()

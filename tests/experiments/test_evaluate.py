@@ -18,24 +18,17 @@ from bayesmpc.experiments.evaluate import (
     evaluate_run,
     plant_steady_state,
 )
-from bayesmpc.experiments.train import OUTPUTS, TrainingSettings, train_models
+from bayesmpc.experiments.train import OUTPUTS
 from bayesmpc.systems.wwtp import WWTPSettings
 
 FIGURES = ("calibration", "std_heatmaps", "step_response")
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> Path:
-    """A tiny data set, all three models trained with small settings, evaluated by the CLI."""
-    run_dir = tmp_path_factory.mktemp("evalrun")
-    assert (
-        main(["generate-data", "--out", str(run_dir), "--runs", "2", "--days", "6", "--quiet"]) == 0
-    )
-    settings = TrainingSettings(bnn_epochs=2, sparse_n_inducing=10, gp_restarts=1)
-    for kind in MODEL_KINDS:
-        train_models(run_dir, kind, run_dir, settings=settings)
-    assert main(["evaluate", "--run", str(run_dir)]) == 0
-    return run_dir
+def run(trained_run) -> Path:
+    """The tiny trained run (all three models), evaluated by the CLI."""
+    assert main(["evaluate", "--run", str(trained_run)]) == 0
+    return trained_run
 
 
 @pytest.fixture(scope="module")
@@ -169,3 +162,37 @@ def test_predictive_rollout_is_the_linear_recursion() -> None:
     np.testing.assert_allclose(std[-1], np.sqrt(np.diag(S)))
     plant = mean[:, 0] + 1.96 * std[:, 0] * np.array([0, 0.5, 0.9, 1.1, 2.0, 0.1])
     assert band_coverage(plant, mean[:, 0], std[:, 0], 0.95) == pytest.approx(3 / 5)
+
+
+def test_leave_one_run_out_refits_the_exact_gp_by_default(metrics) -> None:
+    loro = metrics["leave_one_run_out"]
+    assert loro["setup"]["models"] == ["gp"]
+    assert set(loro["standardized"]) == set(loro["original"]) == {"gp"}
+    assert set(loro["per_run_rmse"]["gp"]["X"]) == {"0", "1"}
+
+
+def test_full_leave_one_run_out_refits_every_model(run, tmp_path) -> None:
+    import shutil
+
+    from bayesmpc.experiments.config import CaseStudyConfig
+
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    cfg = CaseStudyConfig()
+    cfg = cfg.replace(evaluation=cfg.evaluation.replace(leave_one_run_out_models=MODEL_KINDS))
+    loro = evaluate_run(copy, cfg, figures=False)["leave_one_run_out"]
+    assert loro["setup"]["models"] == list(MODEL_KINDS)
+    assert set(loro["standardized"]) == set(MODEL_KINDS)
+
+
+@pytest.mark.parametrize(
+    ("models", "match"),
+    [((), "at least one model"), (("gp", "gp"), "twice"), (("svm",), "unknown")],
+)
+def test_bad_leave_one_run_out_models(models, match) -> None:
+    from bayesmpc.experiments.evaluate import EvaluationSettings
+
+    with pytest.raises(ValueError, match=match):
+        EvaluationSettings(leave_one_run_out_models=models)
+    if not models:  # no models is fine when the check is off
+        EvaluationSettings(leave_one_run_out=False, leave_one_run_out_models=())

@@ -4,14 +4,14 @@ The study times the stochastic MPC with learned models trained on growing data, 
 both formulations of the learned mean (``closed_loop.learned_mean``):
 
 - ``exact``: the learned model inlined in every stage of the NLP (the paper's
-  formulation): the solver evaluates the GP, and its derivatives, at every
+  formulation): the solver evaluates the learned mean and its derivatives at every
   iteration, so the step cost grows with the GP's training points n;
 - ``linearized`` (bayesmpc's default): the learned mean and its Jacobian evaluated
   once per step along the shifted plan; the NLP itself then costs what the nominal
-  MPC costs, and only that one evaluation grows with n.
+  MPC costs.
 
 In both, the zero-order tightening evaluates the learned variance along the plan once
-per step (O(n²) per stage for an exact GP).
+per step: O(n²) per stage for an exact GP.
 
 **Models.** For every size in ``gp_sizes`` an exact GP per output is conditioned on
 the first ``n`` points of one seeded random permutation of the TRAINING split (nested
@@ -19,22 +19,22 @@ subsets, no distance thinning) with the case study's fixed noise variances and, 
 default (``gp_hyperparameters = "case-study"``), the lengthscales and signal variance
 of the case-study GP in ``run_dir/gp``, as the paper's study does; with ``"fit"`` they
 maximize the log marginal likelihood of each subset, from ``gp_restarts`` + 1 starts
-(the step cost depends on n, not on the hyperparameters). For every size in ``sparse_sizes`` the same is done with the sparse (VFE)
-GP; size 0 means the whole training split, for which the sparse GP already trained
-in ``run_dir/sparse-gp`` is reused when it was trained with the same settings on the
-same number of points. The BNN of ``run_dir/bnn`` is the reference whose cost does
-not depend on the data size. Sizes above the training split are skipped.
+(the step cost depends on n, not on the hyperparameters). For every size in
+``sparse_sizes`` the same is done with the sparse (VFE) GP; size 0 means the whole
+training split, for which the sparse GP already trained in ``run_dir/sparse-gp`` is
+reused when it was trained with the same settings on the same number of points. The
+BNN of ``run_dir/bnn`` is the reference whose cost does not depend on the data size.
+Sizes above the training split are skipped.
 
-**Timed window.** Every (model, formulation) runs the same window of the closed loop
-of realization 0 of ``seed`` (the influent and noise of the closed-loop comparison):
-from the band start (``wwtp.funnel.start_time``), where the chance constraint acts,
-with the plant at the reference steady state (``wwtp.x_ref``) and the influent
-forecast fed with the measured history it would hold there; ``warmup`` steps that
-are not timed (the first, cold-started ones), then ``steps`` timed steps. A step's
-time is that of the controller's whole ``make_step`` (set-up, learned terms,
-back-offs, solver): its CPU time (``clock = "cpu"``, robust to other load on the
-machine) or wall time; both are recorded. The controllers run without JIT by default
-(``jit``): compiling an exact GP of hundreds of points takes longer than the study.
+**Timed window.** Every (model, formulation) is built once and runs the same window of
+the closed loop (:mod:`bayesmpc.experiments.timing_window`): from the band start, with
+the plant at the reference steady state, ``warmup`` untimed steps, then ``steps``
+timed ones, all controllers advanced in lockstep so that the machine's load falls on
+all of them alike. A step's time is that of the controller's whole ``make_step``
+(set-up, learned terms, back-offs, solver): its CPU time (``clock = "cpu"``, less
+sensitive to other load than the wall time) or its wall time; both are recorded. The
+controllers run without JIT by default (``jit``): compiling an exact GP of hundreds
+of points takes longer than the whole study.
 
 **Statistics.** Per (model, formulation): the median step time with a percentile-
 bootstrap interval, quartiles and p90 (:func:`~bayesmpc.experiments.crossover.
@@ -44,10 +44,10 @@ scale, with its bootstrap interval over the step times of every size and of the 
 (:func:`~bayesmpc.experiments.crossover.bootstrap_crossover`), or the statement that
 there is none within the sizes measured.
 
-``jobs > 1`` runs the models in that many worker processes
-(:class:`concurrent.futures.ProcessPoolExecutor`, ``spawn``). It shortens the wall
-time, but the processes compete for the cores: keep ``jobs = 1`` (the default) for
-numbers to quote.
+``jobs > 1`` deals the models out to that many worker processes
+(:class:`concurrent.futures.ProcessPoolExecutor`, ``spawn``), each timing its share in
+lockstep. It shortens the wall time, but the processes compete for the cores: keep
+``jobs = 1`` (the default) for numbers to quote.
 """
 
 from __future__ import annotations
@@ -78,6 +78,7 @@ FORMULATIONS = ("exact", "linearized")
 CLOCKS = ("cpu", "wall")
 GP_HYPERPARAMETERS = ("case-study", "fit")
 GROUPS = ("gp", "sparse_gp", "bnn")
+KIND_OF = {"gp": "gp", "sparse_gp": "sparse-gp", "bnn": "bnn"}
 _SUBSET_STREAM = 20_000
 _BOOTSTRAP_STREAM = 20_001
 
@@ -99,10 +100,10 @@ class TimingSettings(Settings):
         "learned-mean formulations timed: exact (inlined in the NLP) and/or linearized",
     )
     steps: int = setting(
-        20, "timed closed-loop steps per model and formulation (from the band start)"
+        15, "timed closed-loop steps per model and formulation (from the band start)"
     )
     warmup: int = setting(
-        3, "closed-loop steps run before the timed ones and not timed (the cold start)"
+        2, "closed-loop steps run before the timed ones and not timed (the cold start)"
     )
     clock: str = setting(
         "cpu", "step time used for the medians and the crossover: cpu (process time) or wall"
@@ -227,12 +228,7 @@ def timed_closed_loop(
     }
 
 
-# -- the timed window -----------------------------------------------------------------------
-def window_start(config: CaseStudyConfig) -> int:
-    """Index of the first closed-loop step of the study's window (the band start)."""
-    return round(config.wwtp.funnel.start_time / config.wwtp.dt)
-
-
+# -- the study's controllers -------------------------------------------------------------
 def study_controller(
     kind: str, bundle: IndependentOutputs, config: CaseStudyConfig, learned_mean: str
 ) -> tuple[MPC, dict[str, float]]:
@@ -256,63 +252,11 @@ def study_controller(
     }
 
 
-def timed_window(controller: MPC, config: CaseStudyConfig, seed: int) -> dict[str, Any]:
-    """Run the study's window (module doc) with ``controller``; its per-step times.
-
-    Returns ``{"cpu_ms": [...], "wall_ms": [...]}`` over the ``timing.steps`` timed
-    steps, and over those steps ``iterations`` (solver iterations, mean),
-    ``fallbacks`` (real-time-iteration steps re-solved by IPOPT) and ``failures``
-    (failed solves).
-    """
-    from bayesmpc.experiments.case_study import plant_step
-    from bayesmpc.experiments.closed_loop import realization
-
-    t_cfg, wwtp = config.timing, config.wwtp
-    k0, total = window_start(config), t_cfg.warmup + t_cfg.steps
-    influent, noise = realization(wwtp, seed, 0, k0 + total)
-    plant = plant_step(wwtp)
-    controller.reset()
-    if controller.disturbance is not None:  # the measured history it would hold at k0
-        for k in range(max(k0 - config.closed_loop.forecast.window, 0), k0):
-            controller.disturbance.observe(k * wwtp.dt, np.array([influent(k * wwtp.dt)]))
-    x = np.array(wwtp.x_ref, dtype=float)
-    cpu, wall, iters = np.zeros(total), np.zeros(total), np.zeros(total)
-    fallback, failed = np.zeros(total, bool), np.zeros(total, bool)
-    for i, k in enumerate(range(k0, k0 + total)):
-        t = k * wwtp.dt
-        p = np.array([influent(t)])
-        c0, w0 = time.process_time(), time.perf_counter()
-        u = controller.make_step(x, p, t)
-        cpu[i], wall[i] = time.process_time() - c0, time.perf_counter() - w0
-        st = controller.stats
-        iters[i], fallback[i], failed[i] = st.iterations, st.solver_fallback, not st.success
-        x = np.maximum(np.array(plant(x, u, p)).ravel() + noise[k], 0.0)
-    timed = slice(t_cfg.warmup, None)
-    return {
-        "cpu_ms": (cpu[timed] * 1e3).tolist(),
-        "wall_ms": (wall[timed] * 1e3).tolist(),
-        "iterations": float(np.mean(iters[timed])),
-        "fallbacks": int(np.sum(fallback[timed])),
-        "failures": int(np.sum(failed[timed])),
-    }
-
-
-def run_task(task: dict[str, Any]) -> dict[str, Any]:
-    """One model of the study (also the worker function): fit or load, then time it in
-    every formulation.
-
-    ``task``: ``group`` ("gp", "sparse_gp" or "bnn"), ``order``, ``config`` (plain
-    dict), ``seed``, ``requested`` (size asked for), and either ``X``/``Y`` (the
-    training subset, with optional fixed GP ``hyperparameters``, see
-    :func:`_fit_bundle`) or ``model_dir`` (a saved bundle to reuse) with ``n_points``.
-    Returns ``{"group", "order", "entry"}``; ``entry["formulations"][f]`` holds the
-    build time (s) and the :func:`timed_window` of formulation ``f``.
-    """
-    from bayesmpc.experiments.config import CaseStudyConfig
+def _model(task: Mapping[str, Any], config: CaseStudyConfig) -> tuple[IndependentOutputs, dict]:
+    """The task's model bundle (fitted or loaded) and the start of its study entry."""
     from bayesmpc.learning.multi_output import IndependentOutputs
 
-    config = CaseStudyConfig.from_dict(task["config"])
-    kind = {"gp": "gp", "sparse_gp": "sparse-gp", "bnn": "bnn"}[task["group"]]
+    kind = KIND_OF[task["group"]]
     if task.get("model_dir"):
         bundle = IndependentOutputs.load(task["model_dir"])
         fit_s = _saved_fit_seconds(Path(task["model_dir"]))
@@ -321,19 +265,68 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         X, Y = np.asarray(task["X"]), np.asarray(task["Y"])
         bundle, fit_s = _fit_bundle(kind, X, Y, config, task.get("hyperparameters"))
         n_points = int(X.shape[0])
-    timed = {}
-    for formulation in config.timing.formulations:
-        controller, build = study_controller(kind, bundle, config, formulation)
-        timed[formulation] = {**build, **timed_window(controller, config, task["seed"])}
-    entry = {
+    return bundle, {
         "n_points": n_points,
         "requested_points": task["requested"],
         "fit_s": fit_s,
         "reused_model": bool(task.get("model_dir")),
         "fixed_hyperparameters": task.get("hyperparameters") is not None,
-        "formulations": timed,
     }
-    return {"group": task["group"], "order": task["order"], "entry": entry}
+
+
+def run_group(tasks: Sequence[dict[str, Any]], progress: bool = False) -> list[dict[str, Any]]:
+    """Models of the study (also the worker function): fit or load each, build it in
+    every formulation, then time all of them in lockstep over the window
+    (:func:`~bayesmpc.experiments.timing_window.run_lockstep`).
+
+    A task: ``group`` ("gp", "sparse_gp" or "bnn"), ``order``, ``config`` (plain
+    dict, the same for all), ``seed``, ``requested`` (size asked for), and either
+    ``X``/``Y`` (the training subset, with optional fixed GP ``hyperparameters``, see
+    :func:`_fit_bundle`) or ``model_dir`` (a saved bundle to reuse) with ``n_points``.
+    Returns per task ``{"group", "order", "entry"}``; ``entry["formulations"][f]``
+    holds the build times (s) and the window's per-step times of formulation ``f``
+    (:meth:`~bayesmpc.experiments.timing_window.WindowRun.result`).
+    """
+    from tqdm.auto import tqdm
+
+    from bayesmpc.experiments.config import CaseStudyConfig
+    from bayesmpc.experiments.timing_window import Realization, WindowRun, run_lockstep
+
+    if not tasks:
+        return []
+    config = CaseStudyConfig.from_dict(tasks[0]["config"])
+    realization = Realization(config, tasks[0]["seed"])
+    forms = config.timing.formulations
+    entries, runs, builds = [], [], []
+    bar = tqdm(
+        total=len(tasks) * len(forms), desc="timing: build", unit="controller", disable=not progress
+    )
+    try:
+        for task in tasks:
+            bar.set_postfix_str(f"{task['group']} n={task['requested']}")
+            bundle, entry = _model(task, config)
+            entries.append(entry)
+            for f in forms:
+                controller, build = study_controller(KIND_OF[task["group"]], bundle, config, f)
+                runs.append(WindowRun(controller, realization))
+                builds.append(build)
+                bar.update()
+    finally:
+        bar.close()
+    run_lockstep(runs, progress)
+    out = []
+    for t, (task, entry) in enumerate(zip(tasks, entries, strict=True)):
+        entry["formulations"] = {
+            f: {**builds[t * len(forms) + j], **runs[t * len(forms) + j].result()}
+            for j, f in enumerate(forms)
+        }
+        out.append({"group": task["group"], "order": task["order"], "entry": entry})
+    return out
+
+
+def run_task(task: dict[str, Any]) -> dict[str, Any]:
+    """One model of the study on its own: :func:`run_group` of ``[task]``."""
+    return run_group([task])[0]
 
 
 def _saved_fit_seconds(model_dir: Path) -> float | None:
@@ -439,23 +432,15 @@ def plan_tasks(
 
 
 def _run_tasks(tasks: list[dict[str, Any]], jobs: int, progress: bool) -> list[dict[str, Any]]:
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=len(tasks), desc="timing study", unit="model", disable=not progress)
+    """All tasks in one lockstep group, or in ``jobs`` groups (sizes dealt out in turn)
+    in as many worker processes."""
+    if jobs == 1 or len(tasks) <= 1:
+        return run_group(tasks, progress)
+    groups = [tasks[i::jobs] for i in range(min(jobs, len(tasks)))]
     results = []
-    try:
-        if jobs == 1:
-            for task in tasks:
-                bar.set_postfix_str(f"{task['group']} n={task['requested']}")
-                results.append(run_task(task))
-                bar.update()
-        else:
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-                for future in as_completed([pool.submit(run_task, t) for t in tasks]):
-                    results.append(future.result())
-                    bar.update()
-    finally:
-        bar.close()
+    with ProcessPoolExecutor(max_workers=len(groups), mp_context=get_context("spawn")) as pool:
+        for future in as_completed([pool.submit(run_group, g) for g in groups]):
+            results += future.result()
     return results
 
 
@@ -537,6 +522,8 @@ def timing_study(
         groups[r["group"]].append(r["entry"])
     t, wwtp = config.timing, config.wwtp
     crossover = summarize(groups, t, seed)
+    from bayesmpc.experiments.timing_window import window_start
+
     k0 = window_start(config)
     result = {
         "settings": t.to_dict(),

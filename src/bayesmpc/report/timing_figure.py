@@ -134,7 +134,7 @@ def save_timing_figure(result: Mapping[str, Any], stem: str | os.PathLike) -> li
     return save_figure(timing_figure(result), stem)
 
 
-def _spread(values: list[int], min_decades: float = 0.11) -> list[int]:
+def _spread(values: list[int], min_decades: float = 0.2) -> list[int]:
     """The values to label on a log axis: each at least ``min_decades`` from the last."""
     kept: list[int] = []
     for v in values:
