@@ -347,8 +347,11 @@ def test_results_schema_documents_every_key() -> None:
         "n_points",
         "n_train",
         "n_test",
-        "total_s",
         "median_step_ms",
+        "interval_ms",
         "sparse_gp",
+        "crossover",
+        "formulations",
+        "clock",
     ]:
         assert f"`{key}`" in doc or f'"{key}"' in doc, key

@@ -156,7 +156,7 @@ class TimingSettings(Settings):
             raise ValueError("the timing study needs gp_sizes, sparse_sizes or bnn")
 
 
-# -- one closed loop ------------------------------------------------------------------------
+# -- models and whole closed loops (also for benchmarks) -----------------------------------
 def _closed_loop_settings(config: CaseStudyConfig, controller: str, steps: int):
     return config.closed_loop.replace(days=steps * config.wwtp.dt, controllers=(controller,))
 

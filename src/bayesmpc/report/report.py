@@ -524,8 +524,9 @@ def _timing_table(timing: Mapping[str, Any]) -> Table:
         f"Stochastic MPC per formulation of the learned mean: {timing.get('clock', 'cpu')} time "
         f"of the controller's step over {w.get('timed_steps')} steps from t = "
         f"{w.get('start_d', 0):g} d (median, its {conf:.0%} bootstrap interval, quartiles); "
-        "fit time (both outputs; – = the trained model), build time (constructing the "
-        "controller, once) and the timed steps re-solved by IPOPT or failed",
+        "fit time (both outputs; for the trained sparse GP and BNN their training time), "
+        "build time (constructing the controller, once, wall) and the timed steps "
+        "re-solved by IPOPT or failed",
         header,
         rows,
         [False, True, True, *([True, True, True, True] * len(forms))],
@@ -741,8 +742,8 @@ def _reading_timing(timing: Mapping[str, Any]) -> list[str]:
             rb = bnn["formulations"][f]
             lo, hi = rb["interval_ms"]
             parts.append(
-                f"the BNN's takes {rb['median_step_ms']:.1f} ms [{lo:.1f}, {hi:.1f}] whatever the "
-                "data size"
+                f"the BNN's step takes {rb['median_step_ms']:.1f} ms [{lo:.1f}, {hi:.1f}] "
+                "whatever the data size"
             )
         if gp and bnn:
             parts.append(_crossover_words(crossover.get(f), gp))
