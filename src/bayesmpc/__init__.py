@@ -23,6 +23,7 @@ _EXPORTS: dict[str, str] = {
     # systems
     "System": "bayesmpc.systems.base",
     "discretize": "bayesmpc.systems.base",
+    "discretize_linear": "bayesmpc.systems.base",
     "reference_integrator": "bayesmpc.systems.base",
     # learned mismatch models
     "ExactGP": "bayesmpc.learning.gp",
@@ -49,6 +50,17 @@ _EXPORTS: dict[str, str] = {
     "Trajectory": "bayesmpc.simulation.trajectory",
     "classify_violations": "bayesmpc.simulation.diagnosis",
     "LeastViolationPlanner": "bayesmpc.simulation.oracle",
+    # Monte Carlo on Dask
+    "run_monte_carlo": "bayesmpc.montecarlo.engine",
+    "MonteCarloRun": "bayesmpc.montecarlo.engine",
+    "MonteCarloIncompleteError": "bayesmpc.montecarlo.engine",
+    "read_runs": "bayesmpc.montecarlo.runlog",
+    "clopper_pearson_interval": "bayesmpc.montecarlo.intervals",
+    "wilson_interval": "bayesmpc.montecarlo.intervals",
+    "run_bootstrap_interval": "bayesmpc.montecarlo.intervals",
+    # artifacts
+    "write_json": "bayesmpc.io",
+    "read_json": "bayesmpc.io",
 }
 
 __all__ = ["__version__", *_EXPORTS]
