@@ -361,7 +361,7 @@ def run_monte_carlo(
         (NumPy values and NaN are converted); the workers import it by name.
     tasks:
         Run indices (``range(2000)``) or mappings of strings and integers
-        (``{"controller": "smpc-gp", "run": 3}``); their keys (:func:`task_key`) must be
+        (``{"controller": "smpc-gp", "run": 3}``); their keys (``task_key``) must be
         unique. The episode gets each task as given.
     out:
         The run log, a JSON-lines file (created with its folder). Each finished task is
@@ -383,7 +383,14 @@ def run_monte_carlo(
     progress, desc:
         Show a progress bar labelled ``desc``.
 
-    Returns the :class:`MonteCarloRun`. Raises ``TypeError`` for an episode the workers
+    Returns
+    -------
+    MonteCarloRun
+        The run log's records and summaries.
+
+    Notes
+    -----
+    Raises ``TypeError`` for an episode the workers
     cannot import, a bad task or non-JSON ``params`` without ``fingerprint``;
     ``ValueError`` for no tasks, duplicate task keys, bad ``workers``/``seed``/
     ``scheduler`` or a corrupt run log; ``SchedulerUnreachableError`` if the scheduler
