@@ -35,12 +35,10 @@ bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --nam
 python benchmarks/export_campaign.py --run "$RUN" --name ablation/rti --out docs/campaign/data/ablation-rti
 
 # 6. the exact band penalty (soft_penalty = 1e10, the default since), real-time iteration:
-#    calibration on seed 1000, evaluation on seed 2, ablation baseline on seed 3
+#    calibration on seed 1000 (hybrid-gp as its reference), evaluation on seed 2
 bayesmpc calibrate --run "$RUN" --config docs/campaign/exact-penalty/calibration.toml --quiet
 python benchmarks/export_campaign.py --run "$RUN" --calibration --out docs/campaign/data/exact-penalty-calibration
 bayesmpc campaign --run "$RUN" --runs 200 --seed 2 --quiet --name exact-penalty/evaluation \
   --controllers smpc-gp,smpc-bnn
 python benchmarks/export_campaign.py --run "$RUN" --name exact-penalty/evaluation --out docs/campaign/data/exact-penalty-evaluation
-bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name exact-penalty/default \
-  --controllers smpc-gp,hybrid-gp
-python benchmarks/export_campaign.py --run "$RUN" --name exact-penalty/default --out docs/campaign/data/exact-penalty-default
+
