@@ -112,12 +112,32 @@ def to_jsonable(obj: Any) -> Any:
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:
-    """Atomically write ``obj`` as indented JSON (NaN/inf are rejected)."""
+    """Atomically write ``obj`` as indented JSON (NaN/inf are rejected).
+
+    Example
+    -------
+    >>> import tempfile, pathlib
+    >>> from bayesmpc import read_json, write_json
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "result.json"
+    >>> write_json(path, {"violations": 3, "rate": 0.01})
+    >>> read_json(path)["violations"]
+    3
+    """
     atomic_write_text(path, json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
 
 def read_json(path: str | os.PathLike) -> Any:
-    """Read a JSON file with a clear error if it is missing or malformed."""
+    """Read a JSON file with a clear error if it is missing or malformed.
+
+    Example
+    -------
+    >>> import tempfile, pathlib
+    >>> from bayesmpc import read_json
+    >>> read_json(pathlib.Path(tempfile.mkdtemp()) / "missing.json")
+    Traceback (most recent call last):
+    ...
+    bayesmpc.errors.MissingInputError: expected a JSON file at ...
+    """
     path = Path(path)
     if not path.is_file():
         raise MissingInputError(f"expected a JSON file at {path}")

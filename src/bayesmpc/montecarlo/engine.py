@@ -76,7 +76,18 @@ Episode = Callable[[Any, int, Any], Mapping[str, Any]]
 
 
 class MonteCarloIncompleteError(ComputationError):
-    """Some tasks failed; the finished ones are recorded (rerun the same call to resume)."""
+    """Some tasks failed; the finished ones are recorded (rerun the same call to resume).
+
+    Example
+    -------
+    >>> from bayesmpc import MonteCarloIncompleteError
+    >>> try:  # doctest: +SKIP
+    ...     run = run_monte_carlo(my_module.episode, range(100), "runs/mc.jsonl")
+    ... except MonteCarloIncompleteError as exc:
+    ...     print("some tasks failed; rerun to retry them:", exc)
+    >>> issubclass(MonteCarloIncompleteError, RuntimeError)
+    True
+    """
 
 
 # ---------------------------------------------------------------------- worker side
@@ -320,6 +331,15 @@ class MonteCarloRun:
     the run log, ``stale`` records in it (same seed, another fingerprint) were not reused.
     ``scheduler`` is the scheduler address or ``"local"``, ``n_workers`` the number of
     workers at the start (0 if nothing was computed), ``wall_time_s`` in seconds.
+
+    Example
+    -------
+    >>> from bayesmpc import MonteCarloRun, run_monte_carlo
+    >>> run = run_monte_carlo(my_module.episode, range(100), "runs/mc.jsonl")  # doctest: +SKIP
+    >>> sum(r["violations"] for r in run.results())  # doctest: +SKIP
+    7
+    >>> "results" in dir(MonteCarloRun)
+    True
     """
 
     path: Path

@@ -24,6 +24,7 @@ def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[flo
 
     Example
     -------
+    >>> from bayesmpc import wilson_interval
     >>> [round(b, 4) for b in wilson_interval(100, 200)]
     [0.4314, 0.5686]
     """
@@ -47,6 +48,7 @@ def clopper_pearson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> 
 
     Example
     -------
+    >>> from bayesmpc import clopper_pearson_interval
     >>> low, high = clopper_pearson_interval(2000, 2000)
     >>> round(low, 5), high
     (0.99816, 1.0)
@@ -95,6 +97,13 @@ def run_bootstrap_interval(
     steps), so intervals that treat steps as independent are too narrow. Resampling
     whole runs (a cluster bootstrap) keeps each run's correlation intact. Seeded, so
     the same counts give the same interval; ``None`` if no run has steps.
+
+    Example
+    -------
+    >>> from bayesmpc import run_bootstrap_interval
+    >>> low, high = run_bootstrap_interval([0, 0, 12, 0], [161, 161, 161, 161])
+    >>> low == 0.0 and high > 12 / 644  # one bad run: wider than the pooled binomial
+    True
     """
     k = np.asarray(counts, dtype=float)
     n = np.asarray(totals, dtype=float)

@@ -39,6 +39,15 @@ def read_runs(path: str | os.PathLike) -> list[dict[str, Any]]:
 
     A missing file has no records. A malformed line elsewhere is corruption and raises
     ``ValueError`` naming the file and the line.
+
+    Example
+    -------
+    >>> import tempfile, pathlib
+    >>> from bayesmpc import read_runs
+    >>> log = pathlib.Path(tempfile.mkdtemp()) / "runs.jsonl"
+    >>> _ = log.write_text('{"key": "0", "result": {}}' + chr(10) + '{"key": "1", "res')
+    >>> [r["key"] for r in read_runs(log)]  # the cut-off last line does not count
+    ['0']
     """
     path = Path(path)
     if not path.is_file():

@@ -160,6 +160,8 @@ def discretize_linear(
 
     Example
     -------
+    >>> import casadi as ca
+    >>> from bayesmpc import System, discretize_linear
     >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
     >>> lag = System.from_expressions("lag", x, u, p, -x + u, ["x"], ["u"])
     >>> step = discretize_linear(lag, 0.5)
