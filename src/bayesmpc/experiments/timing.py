@@ -111,9 +111,17 @@ def _fit_bundle(
 
 
 def timed_closed_loop(
-    kind: str, bundle: IndependentOutputs, config: CaseStudyConfig, seed: int, steps: int
+    kind: str,
+    bundle: IndependentOutputs,
+    config: CaseStudyConfig,
+    seed: int,
+    steps: int,
+    step_times: bool = False,
 ) -> dict[str, Any]:
-    """Build ``smpc-<kind>`` on ``bundle`` and run it; the timing summary of the run."""
+    """Build ``smpc-<kind>`` on ``bundle`` and run it; the timing summary of the run.
+
+    ``step_times`` adds ``step_ms``: the time of every step, ms, in step order.
+    """
     from bayesmpc.experiments.closed_loop import build_controller, run_episode
 
     name = f"smpc-{kind}"
@@ -121,8 +129,8 @@ def timed_closed_loop(
     tic = time.perf_counter()
     controller = build_controller(name, {kind: bundle}, config.wwtp, cl)
     build_s = time.perf_counter() - tic
-    _, summary = run_episode(controller, name, config.wwtp, cl, seed, 0)
-    return {
+    traj, summary = run_episode(controller, name, config.wwtp, cl, seed, 0)
+    out = {
         "total_s": summary["total_time_s"],
         "median_step_ms": summary["median_step_ms"],
         "p90_step_ms": summary["p90_step_ms"],
@@ -130,6 +138,9 @@ def timed_closed_loop(
         "violations": summary["violations"],
         "failures": summary["failures"],
     }
+    if step_times:
+        out["step_ms"] = (traj.solve_time_s * 1e3).tolist()
+    return out
 
 
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
@@ -137,7 +148,8 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
 
     ``task``: ``group`` ("gp", "sparse_gp" or "bnn"), ``config`` (plain dict),
     ``seed``, ``steps``, ``requested`` (size asked for), and either ``X``/``Y`` (the
-    training subset) or ``model_dir`` (a saved bundle to reuse).
+    training subset) or ``model_dir`` (a saved bundle to reuse); optional ``step_times``
+    (see :func:`timed_closed_loop`).
     """
     from bayesmpc.experiments.config import CaseStudyConfig
     from bayesmpc.learning.multi_output import IndependentOutputs
@@ -159,7 +171,16 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         "reused_model": bool(task.get("model_dir")),
         "reused_run": False,
     }
-    entry.update(timed_closed_loop(kind, bundle, config, task["seed"], task["steps"]))
+    entry.update(
+        timed_closed_loop(
+            kind,
+            bundle,
+            config,
+            task["seed"],
+            task["steps"],
+            step_times=bool(task.get("step_times")),
+        )
+    )
     return {"group": task["group"], "order": task["order"], "entry": entry}
 
 
