@@ -21,7 +21,9 @@ A step's time is the wall time of the controller's whole step: ``MPC.make_step``
 bayesmpc, HILO's ``optimize()`` + ``return_prediction()``. The ratio HILO / bayesmpc is
 the ratio of the median step times, with bayesmpc's steps from 30 d on (the regime HILO
 is timed in; ``whole_loop`` gives all steps), and a seeded bootstrap 95 % interval over
-the steps of both. The run prints a table and writes ``benchmarks/results/vs_hilo.json``
+the steps of both. The same ratio of the process's CPU time per step (``cpu_*``) is
+recorded too: on a shared machine, waiting for a core inflates a 1 ms step far more, in
+proportion, than a 1 s one, and CPU time leaves most of that out. The run prints a table and writes ``benchmarks/results/vs_hilo.json``
 atomically after every size (an interrupted run leaves the sizes done; a new run starts
 over, since the comparison must come from one run). Run without ``nice``:
 
@@ -156,8 +158,10 @@ def hilo_summary(reply: dict[str, Any]) -> dict[str, Any]:
         "smpc_setup_s": reply["smpc_setup_s"],
         "load_before": reply["load_before"],
         "load_after": reply["load_after"],
+        "cpu": step_stats([1e3 * r["cpu_s"] for r in rows]),
         "t_d": [r["t_d"] for r in rows],
         "step_ms": ms,
+        "step_cpu_ms": [1e3 * r["cpu_s"] for r in rows],
     }
 
 
@@ -165,11 +169,13 @@ def bayes_summary(runs: list[dict[str, Any]], first_step: int) -> dict[str, Any]
     """The record of one solver's closed loops of one size (``run_task`` entries).
 
     ``steady`` pools the steps ``k >= first_step`` of every run (all steps if no run
-    gets there), ``whole_loop`` every step; ``reps`` gives each run's medians.
+    gets there), ``whole_loop`` every step, ``steady_cpu`` the CPU times of the steady
+    steps; ``reps`` gives each run's medians.
     """
     if not runs:
         raise ValueError("runs must hold at least one closed loop")
     steps = [np.asarray(r["step_ms"], float) for r in runs]
+    cpu = [np.asarray(r["step_cpu_ms"], float) for r in runs]
     window = first_step if all(s.size > first_step for s in steps) else 0
     return {
         "n_points": runs[0]["n_points"],
@@ -179,6 +185,7 @@ def bayes_summary(runs: list[dict[str, Any]], first_step: int) -> dict[str, Any]
         "steady_from_step": window,
         "steady": step_stats(np.concatenate([s[window:] for s in steps])),
         "whole_loop": step_stats(np.concatenate(steps)),
+        "steady_cpu": step_stats(np.concatenate([c[window:] for c in cpu])),
         "reps": [
             {
                 "steady_median_ms": float(np.median(s[window:])),
@@ -189,6 +196,7 @@ def bayes_summary(runs: list[dict[str, Any]], first_step: int) -> dict[str, Any]
             for s, r in zip(steps, runs, strict=True)
         ],
         "step_ms": [np.round(s, 4).tolist() for s in steps],
+        "step_cpu_ms": [np.round(c, 4).tolist() for c in cpu],
     }
 
 
@@ -196,9 +204,12 @@ def size_record(n: int, hilo: dict[str, Any], bayes: dict[str, dict[str, Any]]) 
     """One size: HILO's and each solver's summaries and the ratios HILO / bayesmpc."""
     ratios = {}
     for solver, b in bayes.items():
-        steady = np.concatenate([np.asarray(s)[b["steady_from_step"] :] for s in b["step_ms"]])
+        w = b["steady_from_step"]
+        steady = np.concatenate([np.asarray(s)[w:] for s in b["step_ms"]])
+        steady_cpu = np.concatenate([np.asarray(c)[w:] for c in b["step_cpu_ms"]])
         ratios[solver] = {
             "median_steady": median_ratio(hilo["step_ms"], steady),
+            "cpu_median_steady": median_ratio(hilo["step_cpu_ms"], steady_cpu),
             "median_whole_loop": median_ratio(hilo["step_ms"], np.concatenate(b["step_ms"])),
             "p90_steady": hilo["p90_ms"] / b["steady"]["p90_ms"],
         }
@@ -213,32 +224,25 @@ def size_record(n: int, hilo: dict[str, Any], bayes: dict[str, dict[str, Any]]) 
 def format_table(sizes: list[dict[str, Any]]) -> str:
     """The printed table: median [p90] ms per step, steps timed, ratios with intervals."""
     head = (
-        f"{'n':>4} | {'HILO-MPC median [p90] ms':>26} {'steps':>5} | {'bayesmpc':>8} "
-        f"{'median [p90] ms':>18} {'steps':>5} | {'HILO/bayesmpc (95% CI)':>26} | target"
+        f"{'n':>4} | {'HILO-MPC median [p90] ms':>25} {'steps':>5} | {'bayesmpc':>8} "
+        f"{'median [p90] ms':>17} {'steps':>5} | {'HILO/bayesmpc (95% CI)':>24} | "
+        f"{'CPU-time ratio':>14} | target"
     )
     lines = [head, "-" * len(head)]
     for rec in sizes:
         h = rec["hilo"]
-        first = True
-        for solver, b in rec["bayesmpc"].items():
+        for i, (solver, b) in enumerate(rec["bayesmpc"].items()):
             r = rec["ratio_hilo_over_bayesmpc"][solver]
-            m = r["median_steady"]
-            left = (
-                f"{rec['n']:>4} | {h['median_ms']:>14.1f} [{h['p90_ms']:>8.1f}] {h['steps']:>5}"
-                if first
-                else f"{'':>4} | {'':>26} {'':>5}"
-            )
-            s = b["steady"]
-            target = "" if r["target"] is None else f">= {r['target']:g}: "
-            verdict = (
-                "" if r["meets_target"] is None else ("met" if r["meets_target"] else "not met")
-            )
+            m, c, s = r["median_steady"], r["cpu_median_steady"], b["steady"]
+            left = f"{rec['n']:>4} | {h['median_ms']:>13.1f} [{h['p90_ms']:>9.1f}] {h['steps']:>5}"
+            target = ""
+            if r["target"] is not None:
+                target = f">= {r['target']:g}: {'met' if r['meets_target'] else 'not met'}"
             lines.append(
-                f"{left} | {solver:>8} {s['median_ms']:>8.3f} [{s['p90_ms']:>7.3f}] "
-                f"{s['steps']:>5} | {m['ratio']:>8.0f}x ({m['ci95'][0]:>6.0f}-{m['ci95'][1]:<6.0f}) "
-                f"| {target}{verdict}"
+                f"{left if i == 0 else ' ' * len(left)} | {solver:>8} {s['median_ms']:>7.3f} "
+                f"[{s['p90_ms']:>7.3f}] {s['steps']:>5} | {m['ratio']:>7.0f}x "
+                f"({m['ci95'][0]:>6.0f}-{m['ci95'][1]:<6.0f}) | {c['ratio']:>13.0f}x | {target}"
             )
-            first = False
     return "\n".join(lines)
 
 

@@ -5,7 +5,8 @@ never imports bayesmpc, and drives the peer benchmark ``PEER/wwtp_hilo.py`` thro
 own functions: its data generation (seeded, cached as the peer's ``--data-cache`` npz),
 its GPs (HILO ``GP``, fixed hyperparameters of the peer's main GPs) and its
 chance-constrained HILO ``SMPC``, closed loop from the steady state at ``--steady-from``
-days, exactly as the peer's ``sizes`` stage. The GP subsets of the peer's sizes
+days, exactly as the peer's ``sizes`` stage, plus the process CPU time of each
+``optimize()`` call (``cpu_s``). The GP subsets of the peer's sizes
 (25, 50, 100, 200, 350) are the peer's own draws; other sizes get their own stream.
 
 Protocol: one JSON object per line. The server writes ``{"event": "ready", ...}`` once,
@@ -158,6 +159,7 @@ class Server:
         tic = time.perf_counter()
         smpc = w.build_smpc(gps, self.zm, self.args.horizon, du_fix=True, soft_weight=1e8, p=0.99)
         smpc_setup = time.perf_counter() - tic
+        cpu = _cpu_timed(smpc)
         k0 = round(self.args.steady_from / w.DT)
         rows = w.run_smpc_loop(
             smpc,
@@ -179,10 +181,27 @@ class Server:
             "smpc_setup_s": smpc_setup,
             "steps_requested": steps,
             "budget_s": budget_s,
-            "rows": [{k: r[k] for k in keys} for r in rows],
+            "rows": [
+                {**{k: r[k] for k in keys}, "cpu_s": c} for r, c in zip(rows, cpu, strict=True)
+            ],
             "load_before": list(load_before),
             "load_after": list(os.getloadavg()),
         }
+
+
+def _cpu_timed(smpc) -> list[float]:
+    """Make ``smpc.optimize`` append the process CPU time of each call (s) to the list."""
+    cpu: list[float] = []
+    optimize = smpc.optimize
+
+    def timed(*args, **kwargs):
+        tic = time.process_time()
+        out = optimize(*args, **kwargs)
+        cpu.append(time.process_time() - tic)
+        return out
+
+    smpc.optimize = timed
+    return cpu
 
 
 def serve(args: argparse.Namespace) -> int:

@@ -31,6 +31,7 @@ def fake_reply(n: int, step_s: list[float]) -> dict:
             "t_d": 30.0 + 0.125 * i,
             "step_s": s,
             "ipopt_s": 0.9 * s,
+            "cpu_s": 0.5 * s,
             "iters": 30 + i,
             "status": "Solve_Succeeded",
             "viol_lb": 0.0,
@@ -53,8 +54,9 @@ def fake_reply(n: int, step_s: list[float]) -> dict:
 
 
 def fake_entry(step_ms: list[float], n: int = 25) -> dict:
-    """A ``run_task`` entry with ``step_times``."""
+    """A ``run_task`` entry with ``step_times`` (CPU time: the wall time)."""
     return {
+        "step_cpu_ms": step_ms,
         "n_points": n,
         "fit_s": 0.5,
         "build_s": 2.0,
@@ -148,6 +150,7 @@ def test_size_record_ratios_targets_and_table():
     hilo = bench.hilo_summary(bench.parse_reply(json.dumps(fake_reply(25, [0.3] * 4)), "size"))
     assert hilo["steps_timed"] == 4 and hilo["median_ms"] == pytest.approx(300.0)
     assert hilo["statuses"] == {"Solve_Succeeded": 4}
+    assert hilo["cpu"]["median_ms"] == pytest.approx(150.0)
     # 6 steps per loop, the steady window from step 4: steps 4 and 5 of each run count
     rti = bench.bayes_summary(
         [fake_entry([9, 9, 9, 9, 1, 1]), fake_entry([9, 9, 9, 9, 1, 3])], first_step=4
@@ -161,6 +164,7 @@ def test_size_record_ratios_targets_and_table():
     assert r["rti"]["median_steady"]["ratio"] == pytest.approx(300.0)
     assert r["rti"]["median_whole_loop"]["ratio"] == pytest.approx(300.0 / 9.0)
     assert r["ipopt"]["median_steady"]["ratio"] == pytest.approx(150.0)
+    assert r["rti"]["cpu_median_steady"]["ratio"] == pytest.approx(150.0)  # HILO CPU: half
     assert r["rti"]["target"] == 200.0 and r["rti"]["meets_target"] is True
     assert r["ipopt"]["meets_target"] is False
     assert (
@@ -241,6 +245,6 @@ def test_run_task_step_times_match_its_summary():
     Y = np.column_stack([rng.normal(4.0, 3.0, 12), rng.normal(-20.0, 13.0, 12)])
     task = {"group": "gp", "order": 0, "requested": 12, "X": X, "Y": Y, "seed": 0, "steps": 3}
     entry = run_task({**task, "config": cfg.to_dict(), "step_times": True})["entry"]
-    assert len(entry["step_ms"]) == 3 and entry["n_points"] == 12
+    assert len(entry["step_ms"]) == len(entry["step_cpu_ms"]) == 3 and entry["n_points"] == 12
     assert np.median(entry["step_ms"]) == pytest.approx(entry["median_step_ms"])
     assert "step_ms" not in run_task({**task, "config": cfg.to_dict()})["entry"]

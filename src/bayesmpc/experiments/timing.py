@@ -120,7 +120,8 @@ def timed_closed_loop(
 ) -> dict[str, Any]:
     """Build ``smpc-<kind>`` on ``bundle`` and run it; the timing summary of the run.
 
-    ``step_times`` adds ``step_ms``: the time of every step, ms, in step order.
+    ``step_times`` adds ``step_ms`` and ``step_cpu_ms``: the wall time and the process's
+    CPU time (which other load on the machine inflates less) of every step, ms, in order.
     """
     from bayesmpc.experiments.closed_loop import build_controller, run_episode
 
@@ -129,6 +130,9 @@ def timed_closed_loop(
     tic = time.perf_counter()
     controller = build_controller(name, {kind: bundle}, config.wwtp, cl)
     build_s = time.perf_counter() - tic
+    cpu: list[float] = []
+    if step_times:
+        controller.make_step = _cpu_timed(controller.make_step, cpu)
     traj, summary = run_episode(controller, name, config.wwtp, cl, seed, 0)
     out = {
         "total_s": summary["total_time_s"],
@@ -140,7 +144,20 @@ def timed_closed_loop(
     }
     if step_times:
         out["step_ms"] = (traj.solve_time_s * 1e3).tolist()
+        out["step_cpu_ms"] = (np.array(cpu) * 1e3).tolist()
     return out
+
+
+def _cpu_timed(step, cpu: list[float]):
+    """``step`` that appends the process CPU time of each call (s) to ``cpu``."""
+
+    def timed(*args, **kwargs):
+        tic = time.process_time()
+        out = step(*args, **kwargs)
+        cpu.append(time.process_time() - tic)
+        return out
+
+    return timed
 
 
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
