@@ -22,13 +22,14 @@ bayesmpc, HILO's ``optimize()`` + ``return_prediction()``. The ratio HILO / baye
 the ratio of the median step times, with bayesmpc's steps from 30 d on (the regime HILO
 is timed in; ``whole_loop`` gives all steps), and a seeded bootstrap 95 % interval over
 the steps of both. The same ratio of the process's CPU time per step (``cpu_*``) is
-recorded too: on a shared machine, waiting for a core inflates a 1 ms step far more, in
-proportion, than a 1 s one, and CPU time leaves most of that out. The run prints a table and writes ``benchmarks/results/vs_hilo.json``
+recorded too: on a shared machine, waiting for a core inflates a 1 ms step more, in
+proportion, than a 1 s one; CPU time leaves the waiting out (not the slowdown from shared
+cores and caches). The run prints a table and writes ``benchmarks/results/vs_hilo.json``
 atomically after every size (an interrupted run leaves the sizes done; a new run starts
 over, since the comparison must come from one run). Run without ``nice``:
 
-    python benchmarks/bench_vs_hilo.py --hilo-venv /work/venvs/hilo     # ~10 min
-    python benchmarks/bench_vs_hilo.py --quick                          # smoke test
+    python benchmarks/bench_vs_hilo.py --run RUN --hilo-venv VENV   # 16 min at load 10-13
+    python benchmarks/bench_vs_hilo.py --quick                      # smoke test
 """
 
 from __future__ import annotations
