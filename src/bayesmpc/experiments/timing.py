@@ -203,12 +203,19 @@ def _fit_bundle(
 
 
 def timed_closed_loop(
-    kind: str, bundle: IndependentOutputs, config: CaseStudyConfig, seed: int, steps: int
+    kind: str,
+    bundle: IndependentOutputs,
+    config: CaseStudyConfig,
+    seed: int,
+    steps: int,
+    step_times: bool = False,
 ) -> dict[str, Any]:
     """Build ``smpc-<kind>`` on ``bundle`` and run the whole closed loop from start-up.
 
     The closed-loop settings as they are (not the study's window or formulations); the
     timing summary of the run. For benchmarks that time a whole closed loop.
+    ``step_times`` adds ``step_ms`` and ``step_cpu_ms``: the wall time and the process's
+    CPU time (which other load on the machine inflates less) of every step, ms, in order.
     """
     from bayesmpc.experiments.closed_loop import build_controller, run_episode
 
@@ -217,8 +224,11 @@ def timed_closed_loop(
     tic = time.perf_counter()
     controller = build_controller(name, {kind: bundle}, config.wwtp, cl)
     build_s = time.perf_counter() - tic
-    _, summary = run_episode(controller, name, config.wwtp, cl, seed, 0)
-    return {
+    cpu: list[float] = []
+    if step_times:
+        controller.make_step = _cpu_timed(controller.make_step, cpu)
+    traj, summary = run_episode(controller, name, config.wwtp, cl, seed, 0)
+    out = {
         "total_s": summary["total_time_s"],
         "median_step_ms": summary["median_step_ms"],
         "p90_step_ms": summary["p90_step_ms"],
@@ -226,6 +236,22 @@ def timed_closed_loop(
         "violations": summary["violations"],
         "failures": summary["failures"],
     }
+    if step_times:
+        out["step_ms"] = (traj.solve_time_s * 1e3).tolist()
+        out["step_cpu_ms"] = (np.array(cpu) * 1e3).tolist()
+    return out
+
+
+def _cpu_timed(step, cpu: list[float]):
+    """``step`` that appends the process CPU time of each call (s) to ``cpu``."""
+
+    def timed(*args, **kwargs):
+        tic = time.process_time()
+        out = step(*args, **kwargs)
+        cpu.append(time.process_time() - tic)
+        return out
+
+    return timed
 
 
 # -- the study's controllers -------------------------------------------------------------
@@ -252,7 +278,9 @@ def study_controller(
     }
 
 
-def _model(task: Mapping[str, Any], config: CaseStudyConfig) -> tuple[IndependentOutputs, dict]:
+def model_for_task(
+    task: Mapping[str, Any], config: CaseStudyConfig
+) -> tuple[IndependentOutputs, dict]:
     """The task's model bundle (fitted or loaded) and the start of its study entry."""
     from bayesmpc.learning.multi_output import IndependentOutputs
 
@@ -304,7 +332,7 @@ def run_group(tasks: Sequence[dict[str, Any]], progress: bool = False) -> list[d
     try:
         for task in tasks:
             bar.set_postfix_str(f"{task['group']} n={task['requested']}")
-            bundle, entry = _model(task, config)
+            bundle, entry = model_for_task(task, config)
             entries.append(entry)
             for f in forms:
                 controller, build = study_controller(KIND_OF[task["group"]], bundle, config, f)
