@@ -143,7 +143,10 @@ def _probe_scheduler(address: str) -> None:
 def open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
     """A ``distributed.Client`` and its label: the scheduler address, or ``"local"``."""
     import dask
+    import distributed  # noqa: F401  (before the override: its defaults must outlive it)
 
+    # distributed adds its defaults to dask.config when first imported; imported inside
+    # dask.config.set, they would vanish when the override is undone.
     with dask.config.set(COMM_TIMEOUTS):
         yield from _open_client(scheduler, workers)
 
