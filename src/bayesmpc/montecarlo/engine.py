@@ -76,7 +76,18 @@ Episode = Callable[[Any, int, Any], Mapping[str, Any]]
 
 
 class MonteCarloIncompleteError(ComputationError):
-    """Some tasks failed; the finished ones are recorded (rerun the same call to resume)."""
+    """Some tasks failed; the finished ones are recorded (rerun the same call to resume).
+
+    Example
+    -------
+    >>> from bayesmpc import MonteCarloIncompleteError
+    >>> try:  # doctest: +SKIP
+    ...     run = run_monte_carlo(my_module.episode, range(100), "runs/mc.jsonl")
+    ... except MonteCarloIncompleteError as exc:
+    ...     print("some tasks failed; rerun to retry them:", exc)
+    >>> issubclass(MonteCarloIncompleteError, RuntimeError)
+    True
+    """
 
 
 # ---------------------------------------------------------------------- worker side
@@ -132,18 +143,17 @@ def _probe_scheduler(address: str) -> None:
 def open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
     """A ``distributed.Client`` and its label: the scheduler address, or ``"local"``."""
     import dask
-    import distributed  # first: its defaults join dask's configuration on import
+    import distributed  # noqa: F401  (before the override: its defaults must outlive it)
 
-    # (a ``dask.config.set`` of distributed keys made before that import would, on exit,
-    # remove the whole ``distributed`` section it did not see)
+    # distributed adds its defaults to dask.config when first imported; imported inside
+    # dask.config.set, they would vanish when the override is undone.
     with dask.config.set(COMM_TIMEOUTS):
-        yield from _open_client(distributed, scheduler, workers)
+        yield from _open_client(scheduler, workers)
 
 
-def _open_client(
-    distributed: Any, scheduler: str | None, workers: int
-) -> Iterator[tuple[Any, str]]:
-    Client, LocalCluster = distributed.Client, distributed.LocalCluster
+def _open_client(scheduler: str | None, workers: int) -> Iterator[tuple[Any, str]]:
+    from distributed import Client, LocalCluster
+
     if scheduler is not None:
         _probe_scheduler(scheduler)
         try:
@@ -324,6 +334,15 @@ class MonteCarloRun:
     the run log, ``stale`` records in it (same seed, another fingerprint) were not reused.
     ``scheduler`` is the scheduler address or ``"local"``, ``n_workers`` the number of
     workers at the start (0 if nothing was computed), ``wall_time_s`` in seconds.
+
+    Example
+    -------
+    >>> from bayesmpc import MonteCarloRun, run_monte_carlo
+    >>> run = run_monte_carlo(my_module.episode, range(100), "runs/mc.jsonl")  # doctest: +SKIP
+    >>> sum(r["violations"] for r in run.results())  # doctest: +SKIP
+    7
+    >>> "results" in dir(MonteCarloRun)
+    True
     """
 
     path: Path
@@ -365,7 +384,7 @@ def run_monte_carlo(
         (NumPy values and NaN are converted); the workers import it by name.
     tasks:
         Run indices (``range(2000)``) or mappings of strings and integers
-        (``{"controller": "smpc-gp", "run": 3}``); their keys (:func:`task_key`) must be
+        (``{"controller": "smpc-gp", "run": 3}``); their keys (``task_key``) must be
         unique. The episode gets each task as given.
     out:
         The run log, a JSON-lines file (created with its folder). Each finished task is
@@ -387,7 +406,14 @@ def run_monte_carlo(
     progress, desc:
         Show a progress bar labelled ``desc``.
 
-    Returns the :class:`MonteCarloRun`. Raises ``TypeError`` for an episode the workers
+    Returns
+    -------
+    MonteCarloRun
+        The run log's records and summaries.
+
+    Notes
+    -----
+    Raises ``TypeError`` for an episode the workers
     cannot import, a bad task or non-JSON ``params`` without ``fingerprint``;
     ``ValueError`` for no tasks, duplicate task keys, bad ``workers``/``seed``/
     ``scheduler`` or a corrupt run log; ``SchedulerUnreachableError`` if the scheduler
