@@ -17,9 +17,10 @@ small next to the leading one: there is no catastrophic cancellation for any ``t
 (``A ~ 1/u**2``, ``B ~ 2/u**3``). For ``u >= SWITCH`` they are therefore taken from
 Laplace's continued fraction ``R = 1/(u + rho_1)``, ``rho_n = n/(u + rho_{n+1})``,
 which gives ``A = R rho_1`` and ``B = A rho_2`` as products of positive numbers. The
-fraction is evaluated backwards from depth ``CF_DEPTH`` with the fixed point of the
-recurrence as tail estimate; at ``u = SWITCH`` its relative error is below 1e-14 and
-it falls quickly with ``u``. For ``u < SWITCH`` the NumPy version uses
+fraction is evaluated backwards from depth ``CF_DEPTH`` (NumPy) or ``SYMBOLIC_CF_DEPTH``
+(CasADi) with the fixed point of the recurrence as tail estimate; at ``u = SWITCH`` its
+relative error is below 1e-14 (depth 40) and 2e-11 (depth 24), and it falls quickly
+with ``u``. For ``u < SWITCH`` the NumPy version uses
 ``scipy.special.erfcx`` (relative error ~1e-15) and the CasADi version ``erf``
 (CasADi has no ``erfc``; relative error of the moments below 2e-12 there, because
 ``Q(u) >= Q(SWITCH) = 1.3e-3``). Beyond ``|t| ~ 38.6`` the density underflows and the
@@ -38,7 +39,13 @@ SWITCH = 3.0
 """``|m|/s`` from which on the continued fraction replaces the erfc formula."""
 
 CF_DEPTH = 40
-"""Depth of the backward continued-fraction evaluation."""
+"""Depth of the backward continued-fraction evaluation (NumPy version)."""
+
+SYMBOLIC_CF_DEPTH = 24
+"""Depth in the CasADi version, whose expression is evaluated (and differentiated) at
+every stage of every MPC step: relative error of ``A`` and ``B`` at ``u = SWITCH`` below
+3e-12 and 2e-11 (falling quickly with ``u``), for 40 % fewer operations per hidden unit
+than depth 40."""
 
 _U_MAX = 1e6  # phi and the continued fraction are evaluated at min(u, _U_MAX); phi = 0 there
 _SQRT2 = math.sqrt(2.0)
@@ -46,16 +53,16 @@ _SQRT_2PI = math.sqrt(2.0 * math.pi)
 _SQRT_HALF_PI = math.sqrt(0.5 * math.pi)
 
 
-def _cf_tail(u):
-    """Fixed point of ``rho = (CF_DEPTH + 1) / (u + rho)``, written without cancellation."""
-    n = CF_DEPTH + 1
+def _cf_tail(u, depth: int = CF_DEPTH):
+    """Fixed point of ``rho = (depth + 1) / (u + rho)``, written without cancellation."""
+    n = depth + 1
     return 2.0 * n / (u + (u * u + 4.0 * n) ** 0.5)
 
 
-def _cf_ratios(u):
-    """``(R, A, B)`` from the continued fraction; works on NumPy arrays and CasADi."""
-    rho = _cf_tail(u)
-    for n in range(CF_DEPTH, 1, -1):
+def _cf_ratios(u, depth: int = CF_DEPTH):
+    """``(R, A, B)`` from the continued fraction of ``depth``; NumPy arrays and CasADi."""
+    rho = _cf_tail(u, depth)
+    for n in range(depth, 1, -1):
         rho = n / (u + rho)
     rho1 = 1.0 / (u + rho)
     R = 1.0 / (u + rho1)
@@ -115,7 +122,7 @@ def relu_moments_sym(mean: ca.SX | ca.MX, var: ca.SX | ca.MX) -> tuple[ca.SX, ca
     R_lo = 0.5 * (1.0 - ca.erf(u_lo / _SQRT2)) * _SQRT_2PI * ca.exp(0.5 * u_lo * u_lo)
     A_lo = 1.0 - u_lo * R_lo
     B_lo = R_lo - u_lo * A_lo
-    _, A_hi, B_hi = _cf_ratios(ca.fmin(ca.if_else(small, SWITCH, u), _U_MAX))
+    _, A_hi, B_hi = _cf_ratios(ca.fmin(ca.if_else(small, SWITCH, u), _U_MAX), SYMBOLIC_CF_DEPTH)
     A = ca.if_else(small, A_lo, A_hi)
     B = ca.if_else(small, B_lo, B_hi)
     return _combine(mean, s, var, t, pos, phi, A, B, ca.if_else)
