@@ -42,3 +42,20 @@ bayesmpc campaign --run "$RUN" --runs 200 --seed 2 --quiet --name exact-penalty/
   --controllers smpc-gp,smpc-bnn
 python benchmarks/export_campaign.py --run "$RUN" --name exact-penalty/evaluation --out docs/campaign/data/exact-penalty-evaluation
 
+
+# 7. what limits the exact-penalty design: horizon, learned model or forecast? The same 50
+#    runs (seed 3), gamma = 1, the learned smpc-gp against smpc-true (the stochastic MPC
+#    with the true plant as its model), at N = 32 and 64, with the S_f forecast or the true
+#    future S_f
+bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name exact-penalty/ablation/default \
+  --controllers smpc-gp,smpc-true
+for cfg in docs/campaign/exact-penalty/ablation/*.toml; do
+  name=$(basename "$cfg" .toml)
+  bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name "exact-penalty/ablation/$name" \
+    --controllers smpc-gp,smpc-true --config "$cfg"
+done
+for f in "$RUN"/exact-penalty/ablation/*.json; do
+  name=$(basename "$f" .json)
+  python benchmarks/export_campaign.py --run "$RUN" --name "exact-penalty/ablation/$name" --out "docs/campaign/data/exact-penalty-ablation-$name"
+done
+python benchmarks/receding_oracle.py --seed 2 --horizons 16,32,48,64 --max-runs 17

@@ -435,13 +435,13 @@ def test_real_closed_loop_episode_in_a_campaign(run_dir, tmp_path, cluster):
     summary = run_campaign(
         tmp_path / "run",
         2,
-        ["smpc-gp", "clairvoyant"],
+        ["smpc-gp", "clairvoyant", "smpc-true"],
         seed=4,
         scheduler=cluster.scheduler_address,
         config=config,
         progress=False,
     )
-    for name in ("smpc-gp", "clairvoyant"):
+    for name in ("smpc-gp", "clairvoyant", "smpc-true"):
         r = summary["results"][name]
         assert r["n_runs"] == 2 and r["failures"] == 0
         assert r["step_violation_rate"]["n"] == 2 * 9  # t_{k+1} = 30, 30.125, .., 31 d
@@ -450,6 +450,16 @@ def test_real_closed_loop_episode_in_a_campaign(run_dir, tmp_path, cluster):
     z = summary["results"]["smpc-gp"]["diagnosis"]["z_calibration"]
     assert z["n"] == 18 and 0.0 <= z["coverage_90"] <= 1.0
     assert summary["results"]["clairvoyant"]["diagnosis"]["z_calibration"] == {"n": 0}
+    # the perfect-model stochastic MPC propagates the noise: its one-step sigma is recorded
+    assert summary["results"]["smpc-true"]["diagnosis"]["z_calibration"]["n"] == 18
+
+
+def test_references_need_no_trained_model():
+    from bayesmpc.experiments.campaign.runner import required_kind
+
+    assert required_kind("smpc-gp") == "gp" and required_kind("hybrid-sparse-gp") == "sparse-gp"
+    assert required_kind("nominal") is None
+    assert required_kind("clairvoyant") is None and required_kind("smpc-true") is None
 
 
 def test_run_bootstrap_interval():

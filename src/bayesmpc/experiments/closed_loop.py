@@ -49,9 +49,14 @@ CLAIRVOYANT = "clairvoyant"
 """A reference, not a controller one can build: MPC with the true plant as its model and
 the true future S_f, no learning, no uncertainty, same horizon, band and penalty. What it
 still violates, no MPC with this horizon avoids by better models or forecasts."""
+PERFECT_MODEL = "smpc-true"
+"""A reference: the stochastic MPC with the true plant as its model (nothing learned; its
+uncertainty is the process noise Σ_w and the S_f forecast), same horizon, band, penalty,
+forecast and back-offs. What it still violates is not the learned model's fault."""
 CONTROLLERS = (
     "nominal",
     CLAIRVOYANT,
+    PERFECT_MODEL,
     *(f"hybrid-{k}" for k in known_kinds()),
     *(f"smpc-{k}" for k in known_kinds()),
 )
@@ -277,7 +282,14 @@ def build_controller(
         step = discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", wwtp.rk4_substeps)
         disturbance = KnownFuture(1)
     else:
-        hm = hybrid_model(wwtp, _model_for(name, models), cl.caution)
+        if name == PERFECT_MODEL:
+            hm = HybridModel.known(
+                discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", wwtp.rk4_substeps),
+                B=np.eye(2),
+                sigma_w=np.array(wwtp.noise_std) ** 2,
+            )
+        else:
+            hm = hybrid_model(wwtp, _model_for(name, models), cl.caution)
         step = hm.mean_step()
         if stochastic:
             K = feedback_gain(wwtp, hm) if cl.feedback else None

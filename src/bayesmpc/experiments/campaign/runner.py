@@ -65,8 +65,12 @@ def _known_controllers() -> tuple[str, ...]:
 
 
 def required_kind(controller: str) -> str | None:
-    """The model kind a controller needs (``hybrid-gp`` → ``gp``); ``None`` for nominal."""
-    return controller.split("-", 1)[1] if "-" in controller else None
+    """The model kind a controller needs (``hybrid-gp`` → ``gp``); ``None`` for nominal and
+    for the references that learn nothing (``clairvoyant``, ``smpc-true``)."""
+    from bayesmpc.learning.registry import known_kinds
+
+    kind = controller.split("-", 1)[1] if "-" in controller else None
+    return kind if kind in known_kinds() else None
 
 
 def _check_controllers(
