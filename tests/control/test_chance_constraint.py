@@ -157,6 +157,40 @@ def test_rollout_with_correlated_parameters_matches_monte_carlo():
     np.testing.assert_allclose(sigma[-1], [C[0, 0], C[1, 0], C[1, 1]], rtol=0.03, atol=2e-3)
 
 
+def test_rollout_with_correlated_parameters_equals_the_closed_form():
+    """The O(N²) recursion of the parameters' share against G_k Σ_P G_kᵀ, x_k = … + G_k p."""
+    from bayesmpc.control.propagation import CovariancePropagation
+
+    rng = np.random.default_rng(5)
+    n, q, N = 2, 2, 5
+    prop = CovariancePropagation(
+        nominal=ca.Function(
+            "f", [ca.SX.sym("x", n), ca.SX.sym("u", 1), ca.SX.sym("p", q)], [ca.SX.zeros(n)]
+        ),
+        mismatch=ca.Function("d", [ca.SX.sym("z", n)], [ca.SX.zeros(n), ca.SX.zeros(n)]),
+        B=np.eye(n),
+        sigma_w=np.array([0.01, 0.02]),
+        feature_map=state_features(n, 1),
+    )
+    A = rng.normal(size=(n * n, N))
+    E = rng.normal(size=(n * q, N))
+    var = rng.uniform(size=(n, N))
+    L = rng.normal(size=(N * q, N * q))
+    SP = L @ L.T
+    got = prop.rollout_from_terms(A, var, np.array([0.3, 0.1, 0.2]), E, SP)
+    S = np.array([[0.3, 0.1], [0.1, 0.2]])
+    G = np.zeros((n, N * q))
+    for k in range(N):
+        Ak = A[:, k].reshape(n, n, order="F")
+        S = Ak @ S @ Ak.T + np.diag(var[:, k] + prop.sigma_w)
+        G = Ak @ G
+        G[:, k * q : (k + 1) * q] += E[:, k].reshape(n, q, order="F")
+        total = S + G @ SP @ G.T
+        np.testing.assert_allclose(
+            got[k + 1], [total[0, 0], total[1, 0], total[1, 1]], rtol=1e-10, atol=1e-12
+        )
+
+
 def test_feedback_gives_input_back_offs():
     mpc = _smpc(0.9, -np.inf, feedback=True)
     mpc.ocp.u_lb[:] = -1.0  # a binding-capable input bound

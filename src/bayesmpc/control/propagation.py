@@ -199,8 +199,14 @@ class CovariancePropagation:
 
         ``(A (nx·nx, N), var_d (nd, N), vech Σ_0) -> vech Σ_0..N (n_vech, N+1)``; with
         ``n_params > 0`` also ``E (nx·np, N)`` and ``Σ_P (N·np, N·np)`` as inputs and the
-        parameter term ``G_k Σ_P G_kᵀ`` added. One expanded SX function (no per-stage
-        Python loop at run time).
+        parameters' share added: with ``C_k = Cov(x_k, p)`` (nx × N·np, zero at k = 0),
+
+            C_{k+1} = A_k C_k + E_k Σ_P[k, :],
+            P_{k+1} = A_k P_k A_kᵀ + A_k c_k E_kᵀ + E_k c_kᵀ A_kᵀ + E_k Σ_P[k, k] E_kᵀ,
+
+        ``c_k = C_k[:, k]`` (the state's covariance with the stage's own parameter), which
+        is ``G_k Σ_P G_kᵀ`` for ``x_k = … + G_k p`` at O(N²) instead of O(N³) operations.
+        One expanded SX function (no per-stage Python loop at run time).
         """
         key = f"_rollout_{horizon}_{n_params}"
         cached = self.__dict__.get(key)
@@ -214,15 +220,19 @@ class CovariancePropagation:
         SP = ca.SX.sym("param_cov", N * q, N * q)
         B = ca.DM(self.B)
         S = sym_from_vech(s0, n)
-        G = ca.SX.zeros(n, N * q)
+        C = ca.SX.zeros(n, N * q)  # Cov(x_k, p)
+        P = ca.SX.zeros(n, n)  # the parameters' share of Σ_k
         out = [s0]
         for k in range(N):
             Ak = ca.reshape(A[:, k], n, n)
             S = Ak @ S @ Ak.T + B @ ca.diag(var[:, k] + ca.DM(self.sigma_w)) @ B.T
             if q:
-                G = Ak @ G
-                G[:, k * q : (k + 1) * q] += ca.reshape(E[:, k], n, q)
-                out.append(vech(S + G @ SP @ G.T))
+                blk = slice(k * q, (k + 1) * q)
+                Ek = ca.reshape(E[:, k], n, q)
+                cross = Ak @ C[:, blk] @ Ek.T
+                P = Ak @ P @ Ak.T + cross + cross.T + Ek @ SP[blk, blk] @ Ek.T
+                C = Ak @ C + Ek @ SP[blk, :]
+                out.append(vech(S + P))
             else:
                 out.append(vech(S))
         inputs = [A, var, s0, E, SP] if q else [A, var, s0]
