@@ -176,6 +176,10 @@ class MPC:
         self._ubg = np.zeros(self.layout.n_g)
         self.stats = StepStats()
         self._terms_fn = self._build_plan_terms()
+        idx = vech_indices(ocp.nx)
+        self._vech_diag = np.array([idx.index((i, i)) for i in range(ocp.nx)], dtype=int)
+        self._vech_soft = self._vech_diag[list(ocp.soft_states)]
+        self._input_spread = self._input_spread_weights()
 
     # -- setup --------------------------------------------------------------------
     def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
@@ -299,8 +303,7 @@ class MPC:
                 self.stats.predicted_sigma = sigma_plan
             self.stats.predicted_next = self.stats.predicted_x[1]
             if self.stats.predicted_sigma.size:
-                diag = [vech_indices(ocp.nx).index((i, i)) for i in range(ocp.nx)]
-                var = np.maximum(self.stats.predicted_sigma[1, diag], 0.0)
+                var = np.maximum(self.stats.predicted_sigma[1, self._vech_diag], 0.0)
                 self.stats.predicted_next_std = np.sqrt(var)
         else:
             self.stats.fallback = True
@@ -368,9 +371,8 @@ class MPC:
         """Standard deviations (N+1, ns) of the soft states from Σ_0..N (vech rows)."""
         ocp = self.ocp
         assert ocp.propagation is not None
-        idx = vech_indices(ocp.nx)
-        diag = [idx.index((i, i)) for i in ocp.soft_states]
-        return np.sqrt(np.maximum(sigma[:, diag], 0.0) + ocp.propagation.variance_floor)
+        soft = sigma[:, self._vech_soft]
+        return np.sqrt(np.maximum(soft, 0.0) + ocp.propagation.variance_floor)
 
     def _tighten_inputs(self, sigma: np.ndarray, lbx: np.ndarray, ubx: np.ndarray) -> None:
         """Tighten the input bounds by the spread ``K Σ_k Kᵀ`` that the feedback implies.
@@ -381,15 +383,9 @@ class MPC:
         cross are pinned at their midpoint.
         """
         ocp, lay = self.ocp, self.layout
-        K = ocp.propagation.K if ocp.propagation is not None else None
-        if K is None or not ocp.ns:
+        if self._input_spread is None:
             return
-        n = ocp.nx
-        rows, cols = np.array(vech_indices(n)).T
-        S = np.zeros((ocp.horizon, n, n))
-        S[:, rows, cols] = sigma[: ocp.horizon]
-        S[:, cols, rows] = sigma[: ocp.horizon]
-        std_u = np.sqrt(np.maximum(np.einsum("ij,kjl,ml->kim", K, S, K).diagonal(0, 1, 2), 0.0))
+        std_u = np.sqrt(np.maximum(sigma[: ocp.horizon] @ self._input_spread, 0.0))
         finite = np.isfinite(ocp.u_lb) & np.isfinite(ocp.u_ub)
         q = ocp.quantile(finite, probability=ocp.chance_probability[0])
         lo = ocp.u_lb + q * std_u
@@ -400,6 +396,18 @@ class MPC:
         hi = np.where(cross, mid, hi)
         lbx[lay.u] = lo / ocp.u_scale
         ubx[lay.u] = hi / ocp.u_scale
+
+    def _input_spread_weights(self) -> np.ndarray | None:
+        """``W`` (n_vech, nu) with ``diag(K Σ Kᵀ) = vech(Σ) @ W``; ``None`` without feedback."""
+        ocp = self.ocp
+        K = ocp.propagation.K if ocp.propagation is not None else None
+        if K is None or not ocp.ns:
+            return None
+        K = np.asarray(K, dtype=float)
+        W = np.zeros((len(vech_indices(ocp.nx)), ocp.nu))
+        for m, (i, j) in enumerate(vech_indices(ocp.nx)):
+            W[m] = K[:, i] * K[:, j] * (1.0 if i == j else 2.0)
+        return W
 
     def _constraint_bounds(
         self, t: float, std: np.ndarray | None = None
