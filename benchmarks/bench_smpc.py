@@ -11,8 +11,8 @@ iteration with each QP solver, for smpc-gp and smpc-bnn on the default settings 
 on): median, p90 and p99 step time (wall clock, and the process's CPU time, which other
 load on a shared machine inflates less), failed steps, IPOPT fallbacks, and the closed-loop
 cost with its ratio to IPOPT's on the same realization (``--runs`` realizations), plus
-a breakdown of one step of IPOPT and of the first RTI solver listed (learned terms,
-back-offs, bounds, the solver's compiled iterations — QP data, QP, checks — and its
+a breakdown of one step of IPOPT and of the first RTI solver listed (forecast, learned terms,
+covariance rollout, input back-offs, bounds, the solver's compiled iterations — QP data, QP, checks — and its
 Python, the rest of the step). Run:
 
     python benchmarks/bench_smpc.py --run DIR                # both suites
@@ -82,9 +82,16 @@ class _Timed:
 
 def _profile_step(controller, name, wwtp, cl) -> dict[str, float]:
     """Median ms per step of each part of one MPC step (a second closed loop, instrumented)."""
-    parts: dict[str, list] = {k: [] for k in ("plan_terms", "backoff", "bounds", "step")}
+    keys = ("forecast", "plan_terms", "rollout", "input_backoffs", "bounds", "step")
+    parts: dict[str, list] = {k: [] for k in keys}
+    controller._stage_parameters = _Timed(controller._stage_parameters, parts["forecast"])
     controller._plan_terms = _Timed(controller._plan_terms, parts["plan_terms"])
-    controller._zero_order_backoff = _Timed(controller._zero_order_backoff, parts["backoff"])
+    prop = controller.ocp.propagation
+    if prop is not None:  # a frozen dataclass: the instance attribute shadows the method
+        object.__setattr__(
+            prop, "rollout_from_terms", _Timed(prop.rollout_from_terms, parts["rollout"])
+        )
+    controller._tighten_inputs = _Timed(controller._tighten_inputs, parts["input_backoffs"])
     controller._constraint_bounds = _Timed(controller._constraint_bounds, parts["bounds"])
     controller.make_step = _Timed(controller.make_step, parts["step"])
     solver = controller._solver
@@ -94,10 +101,12 @@ def _profile_step(controller, name, wwtp, cl) -> dict[str, float]:
         primary._eval = _Timed(primary._eval, parts["compiled_iterations"])
         solver.primary = _Timed(primary, parts["solver_call"])
     _, s = run_episode(controller, name, wwtp, cl, seed=0, run=0)
+    if prop is not None:
+        object.__delattr__(prop, "rollout_from_terms")
     n = s["n_steps"]
     out = {f"{k}_ms_per_step": float(np.sum(v) * 1e3 / n) for k, v in parts.items()}
     out["step_median_ms"] = float(np.median(parts["step"]) * 1e3)
-    inner = sum(out[f"{k}_ms_per_step"] for k in ("plan_terms", "backoff", "bounds"))
+    inner = sum(out[f"{k}_ms_per_step"] for k in keys if k != "step")
     inner += out.get("solver_call_ms_per_step", 0.0)
     out["rest_ms_per_step"] = out["step_ms_per_step"] - inner
     if primary is not None:  # the RTI's Python around its compiled iterations
