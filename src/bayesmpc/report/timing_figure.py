@@ -135,9 +135,10 @@ def save_timing_figure(result: Mapping[str, Any], stem: str | os.PathLike) -> li
 
 
 def _spread(values: list[int], min_decades: float = 0.2) -> list[int]:
-    """The values to label on a log axis: each at least ``min_decades`` from the last."""
+    """The values to label on a log axis: each at least ``min_decades`` from its larger
+    neighbour, the largest always (the study's largest size matters most)."""
     kept: list[int] = []
-    for v in values:
-        if v > 0 and (not kept or np.log10(v) - np.log10(kept[-1]) >= min_decades):
+    for v in sorted((v for v in values if v > 0), reverse=True):
+        if not kept or np.log10(kept[-1]) - np.log10(v) >= min_decades:
             kept.append(v)
-    return kept
+    return kept[::-1]
