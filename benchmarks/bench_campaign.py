@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from bayesmpc.experiments.campaign import read_runs, run_campaign
-from bayesmpc.experiments.config import CaseStudyConfig, load_config
+from bayesmpc.case_studies.wwtp.campaign import read_runs, run_campaign
+from bayesmpc.case_studies.wwtp.config import CaseStudyConfig, load_config
 from bayesmpc.io import read_json, write_json
 from bayesmpc.learning.registry import known_kinds
 
@@ -174,7 +174,7 @@ def main() -> None:
         if args.run is None:
             raise SystemExit("bench_campaign: --run DIR is required unless --synthetic")
         try:
-            import bayesmpc.experiments.closed_loop  # noqa: F401
+            import bayesmpc.case_studies.wwtp.closed_loop  # noqa: F401
         except ImportError as exc:
             raise SystemExit(
                 f"bench_campaign: closed loop not available ({exc}); use --synthetic"
@@ -195,7 +195,7 @@ def main() -> None:
     results[mode] = {
         "episode": "SYNTHETIC CPU-bound stand-in (not the case study)"
         if args.synthetic
-        else "closed loop (bayesmpc.experiments.closed_loop)",
+        else "closed loop (bayesmpc.case_studies.wwtp.closed_loop)",
         "controllers": controllers.split(","),
         "runs_per_controller": args.runs,
         "days": None if args.synthetic else config.closed_loop.days,

@@ -33,14 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
-from bayesmpc.experiments.closed_loop import (
+from bayesmpc.case_studies.wwtp.closed_loop import (
     ClosedLoopSettings,
     build_controller,
     load_models,
     run_episode,
 )
-from bayesmpc.experiments.evaluate import dataset_wwtp, plant_steady_state
-from bayesmpc.experiments.train import ensure_support
+from bayesmpc.case_studies.wwtp.evaluate import dataset_wwtp, plant_steady_state
+from bayesmpc.case_studies.wwtp.train import ensure_support
 from bayesmpc.io import write_json
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -65,7 +65,7 @@ def learned_terms_cost(wwtp, models, horizon: int, calls: int = 200) -> list[dic
     This is what the caution adds to every MPC step with the linearized mean and
     zero-order tightening: the wrapped variance is evaluated in the same mapped call.
     """
-    from bayesmpc.experiments.closed_loop import hybrid_model
+    from bayesmpc.case_studies.wwtp.closed_loop import hybrid_model
 
     out = []
     X = np.tile(np.array(wwtp.x_ref)[:, None], (1, horizon))

@@ -171,7 +171,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     load_before = [round(v, 2) for v in os.getloadavg()]
     threshold = 0.2
     if args.data is not None:
-        from bayesmpc.experiments.train import training_arrays
+        from bayesmpc.case_studies.wwtp.train import training_arrays
 
         X, Y = training_arrays(args.data)
         y = Y[:, 0]

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bayesmpc.experiments.case_study import NAMES, nominal_mpc, plant_step
-from bayesmpc.experiments.data import DataSettings, generate_dataset
+from bayesmpc.case_studies.wwtp.case_study import NAMES, nominal_mpc, plant_step
+from bayesmpc.case_studies.wwtp.data import DataSettings, generate_dataset
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings
 from bayesmpc.io import write_json
 from bayesmpc.simulation.closed_loop import simulate
 from bayesmpc.simulation.noise import gaussian_noise
-from bayesmpc.systems.wwtp import WWTPSettings
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

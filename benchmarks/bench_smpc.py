@@ -29,16 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bayesmpc.experiments.closed_loop import (
+from bayesmpc.case_studies.wwtp.closed_loop import (
     ClosedLoopSettings,
     build_controller,
     load_models,
     run_episode,
 )
-from bayesmpc.experiments.train import TrainingSettings, make_regressor, training_arrays
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings
+from bayesmpc.case_studies.wwtp.train import TrainingSettings, make_regressor, training_arrays
 from bayesmpc.io import write_json
 from bayesmpc.learning.multi_output import IndependentOutputs
-from bayesmpc.systems.wwtp import WWTPSettings
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -5,7 +5,7 @@ One run on this machine, the two tools back to back for each GP size n:
 - **bayesmpc**: ``smpc-gp`` with one exact GP per output on the first n points of the
   computation-time study's seeded permutation of the training split (its nested random
   subsets, hyperparameters by maximum marginal likelihood: ``plan_tasks`` and
-  ``run_task`` of ``bayesmpc.experiments.timing``), the whole closed loop from start-up
+  ``run_task`` of ``bayesmpc.case_studies.wwtp.timing``), the whole closed loop from start-up
   (400 steps, 50 d), on the default closed-loop settings (real-time iteration, linearized
   learned mean, JIT) and again with ``closed_loop.solver = "ipopt"``. Each runs once
   before and once after HILO's steps of the same size (``--bayes-reps``), so a change of
@@ -337,8 +337,8 @@ def bayes_data(run: Path | None, seed: int) -> Path:
         return run
     folder = cache_folder() / f"bayesmpc-data-seed{seed}"
     if not (folder / "dataset.csv").is_file():
-        from bayesmpc.experiments.data import DataSettings, generate_dataset, write_dataset
-        from bayesmpc.systems.wwtp import WWTPSettings
+        from bayesmpc.case_studies.wwtp.data import DataSettings, generate_dataset, write_dataset
+        from bayesmpc.case_studies.wwtp.plant import WWTPSettings
 
         table, summary = generate_dataset(WWTPSettings(), DataSettings(), seed=seed)
         write_dataset(folder, table, summary)
@@ -347,8 +347,8 @@ def bayes_data(run: Path | None, seed: int) -> Path:
 
 def bayes_tasks(data: Path, sizes: tuple[int, ...], seed: int, steps: int):
     """The timing study's exact-GP tasks for ``sizes`` (its nested subsets) and config."""
-    from bayesmpc.experiments.config import CaseStudyConfig
-    from bayesmpc.experiments.timing import plan_tasks
+    from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
+    from bayesmpc.case_studies.wwtp.timing import plan_tasks
 
     config = CaseStudyConfig()
     config = config.replace(
@@ -360,7 +360,7 @@ def bayes_tasks(data: Path, sizes: tuple[int, ...], seed: int, steps: int):
 
 def run_bayes(task: dict[str, Any], config, solver: str) -> dict[str, Any]:
     """One timed closed loop of the study's task with ``closed_loop.solver = solver``."""
-    from bayesmpc.experiments.timing import KIND_OF, model_for_task, timed_closed_loop
+    from bayesmpc.case_studies.wwtp.timing import KIND_OF, model_for_task, timed_closed_loop
 
     cfg = config.replace(closed_loop=config.closed_loop.replace(solver=solver))
     bundle, entry = model_for_task(task, cfg)

@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bayesmpc.case_studies.wwtp.closed_loop import InfluentForecastSettings
+from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings
 from bayesmpc.disturbances import GaussianProcessForecast
-from bayesmpc.experiments.closed_loop import InfluentForecastSettings
 from bayesmpc.io import write_json
-from bayesmpc.systems.wwtp import Influent, WWTPSettings
 
 RESULTS = Path(__file__).resolve().parent / "results"
 AHEAD_D = (1.0, 2.0, 4.0)

@@ -17,8 +17,8 @@ import shutil
 import time
 from pathlib import Path
 
-from bayesmpc.experiments.config import CaseStudyConfig
-from bayesmpc.experiments.evaluate import MODEL_KINDS, evaluate_run, load_models
+from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
+from bayesmpc.case_studies.wwtp.evaluate import MODEL_KINDS, evaluate_run, load_models
 from bayesmpc.io import read_json, write_json
 
 ROOT = Path(__file__).resolve().parent.parent

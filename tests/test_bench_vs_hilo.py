@@ -235,7 +235,7 @@ def test_bayes_data_rejects_a_folder_without_data(tmp_path):
 
 # -- the timing study's hook the benchmark uses --------------------------------------------
 def test_run_bayes_step_times_match_its_summary():
-    from bayesmpc.experiments.config import CaseStudyConfig
+    from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 
     cfg = CaseStudyConfig()
     cfg = cfg.replace(

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayesmpc.cli import main
+from bayesmpc.case_studies.wwtp.cli import main
 from bayesmpc.errors import (
     EXIT_ARTIFACT,
     EXIT_COMPUTATION,
@@ -633,7 +633,7 @@ def test_fault_out_below_a_file(run: Path, capsys) -> None:
 
 
 def test_fault_permission_error_mid_command(run: Path, capsys, monkeypatch) -> None:
-    import bayesmpc.experiments.evaluate as ev
+    import bayesmpc.case_studies.wwtp.evaluate as ev
 
     def denied(*_a, **_k):
         raise PermissionError(13, "Permission denied", str(run / "metrics.json"))
@@ -661,7 +661,7 @@ def test_fault_disk_full(run: Path, capsys, monkeypatch) -> None:
 
 
 def test_fault_ctrl_c(run: Path, capsys, monkeypatch) -> None:
-    import bayesmpc.experiments.evaluate as ev
+    import bayesmpc.case_studies.wwtp.evaluate as ev
 
     def interrupted(*_a, **_k):
         raise KeyboardInterrupt
@@ -674,7 +674,7 @@ def test_fault_ctrl_c(run: Path, capsys, monkeypatch) -> None:
 
 
 def test_fault_internal_error_and_debug(run: Path, capsys, monkeypatch) -> None:
-    import bayesmpc.experiments.evaluate as ev
+    import bayesmpc.case_studies.wwtp.evaluate as ev
 
     def bug(*_a, **_k):
         raise ZeroDivisionError("a bug")
@@ -786,7 +786,7 @@ def test_temporary_files_live_in_one_folder_and_are_pruned(tmp_path: Path, monke
     import sys
     import tempfile
 
-    from bayesmpc.cli import _scoped_tempdir
+    from bayesmpc.case_studies.wwtp.cli import _scoped_tempdir
 
     monkeypatch.setenv("BAYESMPC_TMP", str(tmp_path))
     dead = subprocess.run(
@@ -850,7 +850,15 @@ def test_fault_signal_during_generate_data(run: Path, signame: str, tmp_path: Pa
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     proc = subprocess.Popen(
-        [sys.executable, "-m", "bayesmpc.cli", "generate-data", "--out", str(run), "--quiet"],
+        [
+            sys.executable,
+            "-m",
+            "bayesmpc.case_studies.wwtp.cli",
+            "generate-data",
+            "--out",
+            str(run),
+            "--quiet",
+        ],
         stderr=subprocess.PIPE,
         env=env,
         preexec_fn=default_signals,

@@ -2,9 +2,9 @@
 
 import pytest
 
+from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
+from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 from bayesmpc.errors import ConfigError
-from bayesmpc.experiments.closed_loop import ClosedLoopSettings
-from bayesmpc.experiments.config import CaseStudyConfig
 
 
 def test_calibrated_pairs_round_trip_through_a_plain_dict():

@@ -1,16 +1,16 @@
 import numpy as np
 import pytest
 
-from bayesmpc.control.mpc import MPC
-from bayesmpc.experiments.case_study import (
+from bayesmpc.case_studies.wwtp.case_study import (
     NAMES,
     nominal_mpc,
     nominal_step,
     plant_step,
     tracking_ocp,
 )
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings
+from bayesmpc.control.mpc import MPC
 from bayesmpc.simulation.closed_loop import simulate
-from bayesmpc.systems.wwtp import WWTPSettings
 
 
 @pytest.fixture(scope="module")

@@ -245,7 +245,7 @@ def test_bad_solver_names_and_options_raise_clear_errors():
 
 
 def test_closed_loop_settings_validate_the_solver():
-    from bayesmpc.experiments.closed_loop import ClosedLoopSettings
+    from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
 
     assert ClosedLoopSettings(solver="rti-osqp").solver == "rti-osqp"
     with pytest.raises(ValueError, match="unknown solver 'fast'"):

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from bayesmpc.experiments.case_study import NAMES, nominal_mpc, plant_step
+from bayesmpc.case_studies.wwtp.case_study import NAMES, nominal_mpc, plant_step
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings
 from bayesmpc.io import ArtifactError
 from bayesmpc.simulation.closed_loop import simulate
 from bayesmpc.simulation.noise import gaussian_noise
 from bayesmpc.simulation.trajectory import Trajectory
-from bayesmpc.systems.wwtp import WWTPSettings
 
 
 @pytest.fixture(scope="module")

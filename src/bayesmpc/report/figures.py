@@ -474,7 +474,7 @@ def step_bands_figure(
 ) -> Figure:
     """Open-loop predictive bands of each hybrid model (columns) for each step target (rows).
 
-    ``table`` is the long table of :func:`bayesmpc.experiments.evaluate.step_band_study`
+    ``table`` is the long table of :func:`bayesmpc.case_studies.wwtp.evaluate.step_band_study`
     (columns ``target_F, t, system, caution, <state>_mean, <state>_std``); ``targets``
     its ``metrics["targets"]`` (for the titles: outside the data, coverage). The band
     is ``mean ± z std`` with ``z`` the central-``level`` Gaussian quantile, without

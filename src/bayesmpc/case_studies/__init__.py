@@ -1,0 +1,1 @@
+"""Case studies built on the bayesmpc core: each one a package that knows its own plant."""

@@ -1,0 +1,106 @@
+"""The campaign's episodes on the generic Monte Carlo engine (:mod:`bayesmpc.montecarlo`).
+
+A campaign task is ``{"controller": name, "run": i}``; the engine runs
+:func:`campaign_task` for each, with :class:`CampaignParams` (the model files by value,
+the configuration and the episode function) sent to every worker once. The workers
+import :func:`campaign_task` and the episode functions by name (Dask pickles functions
+by reference), so they must stay importable at their module paths.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bayesmpc.case_studies.wwtp.campaign.constants import EpisodeFn
+from bayesmpc.case_studies.wwtp.campaign.payload import (
+    ModelPayload,
+    cached_controller,
+    worker_config,
+    worker_models,
+)
+from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
+from bayesmpc.montecarlo.runlog import callable_name, fingerprint
+
+# ---------------------------------------------------------------------- worker side
+
+
+def _closed_loop_settings(config: CaseStudyConfig) -> Any:
+    from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
+
+    for value in vars(config).values():
+        if isinstance(value, ClosedLoopSettings):
+            return value
+    return ClosedLoopSettings()
+
+
+def closed_loop_episode(
+    name: str, models: dict[str, Any], config_dict: dict[str, Any], seed: int, run: int
+) -> dict[str, Any]:
+    """The default episode: one closed loop of ``name`` from ``closed_loop``.
+
+    Adds ``X_near_edge`` (biomass X at t = k dt, mg/L, k = 0..n) and ``dt_d`` (d) to
+    the episode summary for the campaign figure.
+    """
+    from bayesmpc.case_studies.wwtp import closed_loop
+
+    config = worker_config(config_dict)
+    cl = _closed_loop_settings(config)
+    controller = cached_controller(
+        name,
+        models,
+        config_dict,
+        lambda: closed_loop.build_controller(name, models, config.wwtp, cl),
+    )
+    out = closed_loop.run_episode(controller, name, config.wwtp, cl, seed, run)
+    traj, summary = out if isinstance(out, tuple) else (None, out)
+    summary = dict(summary)
+    if traj is not None and "X_near_edge" not in summary:
+        summary["X_near_edge"] = np.asarray(traj.x)[:, 0].tolist()
+    summary.setdefault("dt_d", float(config.wwtp.dt))
+    return summary
+
+
+# The campaign fingerprint names the episode function by ``module.qualname``: the default
+# episode keeps the name it had before the campaign module became a package, so the
+# runs.jsonl of earlier campaigns stays resumable. The package re-exports it under that
+# name, which is also the reference Dask pickles it by.
+closed_loop_episode.__module__ = "bayesmpc.case_studies.wwtp.campaign"
+
+
+@dataclass(frozen=True)
+class CampaignParams:
+    """What every worker of a campaign gets once: model files, configuration, episode."""
+
+    payload: ModelPayload
+    config_dict: dict[str, Any]
+    episode_fn: EpisodeFn
+
+
+def campaign_task(task: Mapping[str, Any], seed: int, params: CampaignParams) -> dict[str, Any]:
+    """The engine's episode for one ``{"controller", "run"}`` task of a campaign."""
+    return params.episode_fn(
+        task["controller"],
+        worker_models(params.payload),
+        params.config_dict,
+        seed,
+        task["run"],
+    )
+
+
+def run_key(controller: str, run: int) -> str:
+    """The unique key of one closed loop of a campaign (the engine's key of its task)."""
+    return f"{controller}/{run}"
+
+
+def campaign_fingerprint(
+    config_dict: Mapping[str, Any], models_digest: str, episode_fn: EpisodeFn
+) -> str:
+    """Identity of a campaign's inputs besides the seed: config, models, episode function.
+
+    The episode's settings (``functools.partial`` arguments) are not included.
+    """
+    return fingerprint(config=config_dict, models=models_digest, episode=callable_name(episode_fn))

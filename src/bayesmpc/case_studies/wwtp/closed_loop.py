@@ -1,0 +1,533 @@
+"""Closed-loop comparison of nominal, hybrid and stochastic MPC on the wastewater plant.
+
+Every controller sees the same noise sequence and the same influent realization for a
+given ``(seed, run)`` (common random numbers), starts from the spec's initial state and
+runs the biomass band as a soft constraint (chance constraint in the stochastic MPCs).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bayesmpc.case_studies.wwtp.case_study import (
+    NAMES,
+    band_bounds,
+    nominal_step,
+    plant_step,
+    tracking_ocp,
+)
+from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, contois_plant, funnel_bounds
+from bayesmpc.control.feedback import linearize, lqr_gain
+from bayesmpc.control.hybrid import HybridModel, state_features
+from bayesmpc.control.mpc import MPC
+from bayesmpc.control.ocp import EDGE_ALLOCATIONS, TIGHTENINGS
+from bayesmpc.control.solvers import HESSIANS
+from bayesmpc.disturbances.base import KnownFuture
+from bayesmpc.disturbances.gp_forecast import GaussianProcessForecast, TimeKernel
+from bayesmpc.learning.multi_output import IndependentOutputs
+from bayesmpc.learning.registry import known_kinds
+from bayesmpc.settings import Settings, setting
+from bayesmpc.simulation.closed_loop import simulate
+from bayesmpc.simulation.diagnosis import (
+    calibration_counts,
+    classify_violations,
+    standardized_errors,
+)
+from bayesmpc.simulation.noise import gaussian_noise
+from bayesmpc.simulation.trajectory import Trajectory
+from bayesmpc.systems.base import discretize
+from bayesmpc.validation import check_int, check_nonnegative, check_positive, check_probability
+
+KIND_OF = {"gp": "gp", "sparse-gp": "sparse-gp", "bnn": "bnn"}
+CLAIRVOYANT = "clairvoyant"
+"""A reference, not a controller one can build: MPC with the true plant as its model and
+the true future S_f, no learning, no uncertainty, same horizon, band and penalty. What it
+still violates, no MPC with this horizon avoids by better models or forecasts."""
+CONTROLLERS = (
+    "nominal",
+    CLAIRVOYANT,
+    *(f"hybrid-{k}" for k in known_kinds()),
+    *(f"smpc-{k}" for k in known_kinds()),
+)
+DEFAULT_CONTROLLERS = ("nominal", "hybrid-gp", "hybrid-bnn", "smpc-gp", "smpc-bnn")
+
+
+FORECAST_MODELS = ("gp", "constant", "known")
+
+
+@dataclass(frozen=True)
+class InfluentForecastSettings(Settings):
+    """The stochastic MPCs' forecast of S_f: a Gaussian process in time (disturbances).
+
+    The defaults are the maximum-marginal-likelihood fit on the S_f series of the default
+    training data (``python benchmarks/fit_influent_forecast.py --data RUN``, recorded in
+    ``benchmarks/results/influent_forecast.json``).
+    """
+
+    model: str = setting(
+        "gp",
+        "gp (Gaussian process in time conditioned on the measured S_f history), "
+        "constant (the current S_f held over the horizon, no uncertainty; the spec's reading) "
+        "or known (the true future S_f: an oracle for ablations, not a controller)",
+    )
+    variance: float = setting(6.76e4, "signal variance of the squared-exponential kernel, (mg/L)^2")
+    lengthscale: float = setting(4.26, "length scale of the kernel, d")
+    mean: float = setting(5500.4, "prior mean of S_f, mg/L")
+    noise: float = setting(1.0, "measurement-noise variance of S_f, (mg/L)^2")
+    window: int = setting(48, "measured S_f samples kept (48 = 6 d at dt = 0.125 d)")
+    stride: int = setting(2, "condition on every stride-th kept sample (newest always)")
+    in_hybrid: bool = setting(
+        False, "also give the certainty-equivalent hybrid MPCs the forecast mean (spec: off)"
+    )
+
+    def validate(self) -> None:
+        if self.model not in FORECAST_MODELS:
+            raise ValueError(f"model must be one of {FORECAST_MODELS}, got {self.model!r}")
+        check_positive("variance", self.variance)
+        check_positive("lengthscale", self.lengthscale)
+        check_positive("noise", self.noise)
+        check_int("window", self.window, minimum=1)
+        check_int("stride", self.stride, minimum=1)
+
+    def build(self) -> GaussianProcessForecast | KnownFuture | None:
+        """The forecast model (``None`` for ``model = "constant"``)."""
+        if self.model == "constant":
+            return None
+        if self.model == "known":
+            return KnownFuture(1)
+        kernel = TimeKernel(
+            variance=self.variance, lengthscale=self.lengthscale, mean=self.mean, noise=self.noise
+        )
+        return GaussianProcessForecast([kernel], window=self.window, stride=self.stride)
+
+
+@dataclass(frozen=True)
+class ClosedLoopSettings(Settings):
+    """The closed-loop experiment of spec section 8."""
+
+    days: float = setting(50.0, "length of the closed loop, d")
+    horizon: int = setting(32, "MPC horizon N, steps")
+    probability: float = setting(
+        0.99,
+        "chance-constraint probability of the biomass band; the single source of the "
+        "back-offs, the campaign target (1 - p) and the target line in the figures",
+    )
+    edge_allocation: str = setting(
+        "split",
+        "two-sided band: split (each edge gets (1-p)/2, so P(inside) >= p by the union bound) "
+        "or per-edge (each edge 1-p)",
+    )
+    backoff_multiplier: float = setting(
+        1.0, "gamma: the back-offs are gamma * q * sigma (1 = the Gaussian theory)"
+    )
+    calibrated: tuple[tuple[str, float], ...] = setting(
+        (),
+        "per-controller gamma from `bayesmpc calibrate` ((name, gamma) pairs); read from "
+        "RUN/calibration.json by closed-loop and campaign, overriding backoff_multiplier",
+    )
+    feedback: bool = setting(
+        True,
+        "stochastic MPCs propagate with the LQR feedback u = u_bar + K (x - mu) "
+        "(LQR on the hybrid model at the reference, weights Q and R + Rc)",
+    )
+    forecast: InfluentForecastSettings = setting(
+        InfluentForecastSettings(), "forecast of the influent S_f over the horizon"
+    )
+    soft_penalty: float = setting(
+        1.0e10,
+        "exact (L1) penalty per unit slack of the band, in units of x_scale (1e10 = 1e7 per "
+        "mg/L and step: above the cost of any plan that keeps the band, so the band is left "
+        "only where no plan over the horizon keeps it; 1e7 traded the band for tracking cost)",
+    )
+    cost_trace: bool = setting(False, "add the trace terms of the expected quadratic cost")
+    controllers: tuple[str, ...] = setting(DEFAULT_CONTROLLERS, "controllers compared")
+    max_iter: int = setting(100, "IPOPT iteration limit per step")
+    learned_mean: str = setting(
+        "linearized",
+        "learned mean in the NLP: exact (inlined) or linearized (first-order along the last plan)",
+    )
+    passes: int = setting(
+        1,
+        "linearize-and-solve passes per step (linearized mean / zero-order tightening); "
+        "each pass re-evaluates the learned terms at the last solution",
+    )
+    jit: bool = setting(
+        True, "compile the learned model's per-stage terms with the C compiler (~10 s per model)"
+    )
+    hessian: str = setting(
+        "exact", "IPOPT Hessian: exact (second derivatives by AD) or limited-memory (L-BFGS)"
+    )
+    tightening: str = setting(
+        "zero-order",
+        "chance-constraint tightening: zero-order (back-offs along the last plan) or full",
+    )
+    caution: bool = setting(
+        False, "inflate the learned variance away from the training inputs (learning/support.py)"
+    )
+    solver: str = setting(
+        "rti",
+        "MPC solver: rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP step per MPC "
+        "step, a few in strong transients, IPOPT on its failed or poor steps) or ipopt",
+    )
+
+    def validate(self) -> None:
+        check_positive("days", self.days)
+        check_int("horizon", self.horizon, minimum=1)
+        check_probability("probability", self.probability)
+        if self.edge_allocation not in EDGE_ALLOCATIONS:
+            raise ValueError(
+                f"edge_allocation must be one of {EDGE_ALLOCATIONS}, got {self.edge_allocation!r}"
+            )
+        check_nonnegative("backoff_multiplier", self.backoff_multiplier)
+        for entry in self.calibrated:
+            if len(entry) != 2 or entry[0] not in CONTROLLERS or float(entry[1]) < 0:
+                raise ValueError(
+                    f"calibrated must hold (controller, gamma >= 0) pairs, got {entry!r}"
+                )
+
+        if self.tightening not in TIGHTENINGS:
+            raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
+        if self.hessian not in HESSIANS:
+            raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
+        check_int("passes", self.passes, minimum=1)
+        from bayesmpc.control.solvers import check_solver
+
+        check_solver(self.solver)
+        if self.learned_mean not in ("exact", "linearized"):
+            raise ValueError(
+                f"learned_mean must be 'exact' or 'linearized', got {self.learned_mean!r}"
+            )
+        for name in self.controllers:
+            if name not in CONTROLLERS:
+                raise ValueError(
+                    f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}"
+                )
+
+    def multiplier(self, name: str) -> float:
+        """The back-off multiplier gamma of controller ``name``."""
+        return float(dict(self.calibrated).get(name, self.backoff_multiplier))
+
+    @property
+    def target_rate(self) -> float:
+        """The violation rate the chance constraint promises, 1 - probability."""
+        return 1.0 - self.probability
+
+
+def load_models(run_dir: str | os.PathLike) -> dict[str, IndependentOutputs]:
+    """Every trained model bundle found in ``run_dir`` (``run_dir/<kind>/model.json``)."""
+    run_dir = Path(run_dir)
+    return {
+        k: IndependentOutputs.load(run_dir / k)
+        for k in known_kinds()
+        if (run_dir / k / "model.json").is_file()
+    }
+
+
+def _model_for(name: str, models: dict[str, IndependentOutputs]) -> IndependentOutputs:
+    kind = name.split("-", 1)[1]
+    if kind not in models:
+        raise ValueError(
+            f"controller {name!r} needs a trained {kind!r} model; run `bayesmpc train --model {kind}`"
+        )
+    return models[kind]
+
+
+def hybrid_model(
+    wwtp: WWTPSettings, bundle: IndependentOutputs, caution: bool = False
+) -> HybridModel:
+    """The case study's hybrid model: B = I, features = states, Σ^w = diag(noise_std²)."""
+    return HybridModel(
+        nominal=nominal_step(wwtp),
+        mismatch=bundle.to_casadi(include_noise=False, caution=caution),
+        B=np.eye(2),
+        sigma_w=np.array(wwtp.noise_std) ** 2,
+        feature_map=state_features(2, 1),
+    )
+
+
+def feedback_gain(wwtp: WWTPSettings, hm: HybridModel) -> np.ndarray:
+    """LQR gain (nu × nx) of the hybrid mean model linearized at the reference.
+
+    Weights: the OCP's Q, and R + Rc on the input (the rate penalty is what keeps the
+    MPC's own feedback gentle; without it the assumed feedback would be too strong).
+    """
+    A, B = linearize(
+        hm.mean_step(), np.array(wwtp.x_ref), np.array(wwtp.u_ref), np.array([wwtp.influent.base])
+    )
+    return lqr_gain(A, B, np.array(wwtp.Q), np.array(wwtp.R) + np.array(wwtp.Rc))
+
+
+def build_controller(
+    name: str, models: dict[str, IndependentOutputs], wwtp: WWTPSettings, cl: ClosedLoopSettings
+) -> MPC:
+    """Build controller ``name`` once (its NLP is re-solved every step)."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")
+    propagation = linearized = disturbance = None
+    stochastic = name.startswith("smpc-")
+    if name == "nominal":
+        step = nominal_step(wwtp)
+    elif name == CLAIRVOYANT:
+        step = discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", wwtp.rk4_substeps)
+        disturbance = KnownFuture(1)
+    else:
+        hm = hybrid_model(wwtp, _model_for(name, models), cl.caution)
+        step = hm.mean_step()
+        if stochastic:
+            K = feedback_gain(wwtp, hm) if cl.feedback else None
+            propagation = hm.propagation(K=K)
+        if cl.learned_mean == "linearized":
+            linearized = hm
+        if stochastic or cl.forecast.in_hybrid:
+            disturbance = cl.forecast.build()
+    ocp = tracking_ocp(
+        wwtp,
+        step,
+        cl.horizon,
+        band=True,
+        propagation=propagation,
+        probability=cl.probability,
+        cost_trace=cl.cost_trace,
+        soft_penalty=cl.soft_penalty,
+        tightening=cl.tightening,
+        linearized=linearized,
+        edge_allocation=cl.edge_allocation,
+        backoff_multiplier=cl.multiplier(name),
+    )
+    return MPC(
+        ocp,
+        wwtp.dt,
+        np.array(wwtp.x_ref),
+        np.array(wwtp.u_ref),
+        soft_bounds=band_bounds(wwtp),
+        max_iter=cl.max_iter,
+        hessian=cl.hessian,
+        jit=cl.jit,
+        passes=cl.passes,
+        disturbance=disturbance,
+        solver=cl.solver,
+    )
+
+
+def realization(wwtp: WWTPSettings, seed: int, run: int, steps: int) -> tuple[Influent, np.ndarray]:
+    """Influent and noise of closed-loop run ``run`` (shared by every controller)."""
+    influent = Influent.draw(wwtp.influent, np.random.default_rng([seed, run, 2]))
+    noise = gaussian_noise([seed, run, 3], steps, np.array(wwtp.noise_std))
+    return influent, noise
+
+
+def band_violations(wwtp: WWTPSettings, t: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Distance (mg/L) of each biomass value outside the band (0 inside)."""
+    lo, hi = funnel_bounds(wwtp, t)
+    return np.maximum(lo - X, 0.0) + np.maximum(X - hi, 0.0)
+
+
+def closed_loop_cost(wwtp: WWTPSettings, traj: Trajectory, from_time: float = 0.0) -> float:
+    """Realized stage cost sum of the spec (states after each step, inputs and rates).
+
+    Only steps whose input is applied at ``t ≥ from_time`` (d) count: ``from_time = 0``
+    is the whole run, which start-up dominates; the band's start time gives the cost
+    of the band phase, where the chance constraint acts.
+    """
+    ex = traj.x[1:] - np.array(wwtp.x_ref)
+    eu = traj.u - np.array(wwtp.u_ref)
+    du = np.diff(np.vstack([np.array(wwtp.u_ref)[None, :], traj.u]), axis=0)
+    stage = (
+        np.sum(ex**2 * np.array(wwtp.Q), axis=1)
+        + np.sum(eu**2 * np.array(wwtp.R), axis=1)
+        + np.sum(du**2 * np.array(wwtp.Rc), axis=1)
+    )
+    return float(np.sum(stage[traj.t[:-1] >= from_time]))
+
+
+def episode_diagnosis(wwtp: WWTPSettings, traj: Trajectory) -> dict[str, Any]:
+    """Violations by edge and planned/unplanned, and the calibration of the X predictions.
+
+    Over the band steps (``t_{k+1} ≥`` the band's start): see
+    :mod:`bayesmpc.simulation.diagnosis`.
+    """
+    t_next = traj.t[1:]
+    band = t_next >= wwtp.funnel.start_time
+    lo, hi = funnel_bounds(wwtp, t_next[band])
+    X_next = traj.x[1:, 0][band]
+    out: dict[str, Any] = classify_violations(X_next, lo, hi, traj.slack_next[band])
+    z = standardized_errors(X_next, traj.predicted_next[band, 0], traj.predicted_next_std[band, 0])
+    out["z_calibration"] = calibration_counts(z)
+    return out
+
+
+def run_episode(
+    controller: MPC,
+    name: str,
+    wwtp: WWTPSettings,
+    cl: ClosedLoopSettings,
+    seed: int,
+    run: int,
+    progress: bool = False,
+) -> tuple[Trajectory, dict[str, Any]]:
+    """One closed loop of ``controller``; returns the trajectory and its summary."""
+    steps = round(cl.days / wwtp.dt)
+    influent, noise = realization(wwtp, seed, run, steps)
+    if isinstance(controller.disturbance, KnownFuture):  # clairvoyant / known forecast
+        controller.disturbance.set_signal(influent)
+    controller.reset()
+    tic = time.perf_counter()
+    traj = simulate(
+        plant_step(wwtp),
+        controller,
+        np.array(wwtp.x0),
+        steps,
+        wwtp.dt,
+        disturbance=lambda t: np.array([influent(t)]),
+        noise=noise,
+        state_min=np.zeros(2),
+        names=NAMES,
+        metadata={"controller": name, "seed": seed, "run": run},
+        progress=progress,
+    )
+    wall = time.perf_counter() - tic
+    viol = band_violations(wwtp, traj.t[1:], traj.x[1:, 0])
+    ms = traj.solve_time_s * 1e3
+    summary = {
+        "violations": int(np.sum(viol > 0)),
+        "max_violation": float(viol.max()),
+        "cost": closed_loop_cost(wwtp, traj),
+        "total_time_s": float(traj.solve_time_s.sum()),
+        "wall_time_s": wall,
+        "median_step_ms": float(np.median(ms)),
+        "p90_step_ms": float(np.percentile(ms, 90)),
+        "failures": traj.failures,
+        "soft_slack_max": float(traj.slack_max.max()),
+        "n_steps": steps,
+        "n_band_steps": int(np.sum(traj.t[1:] >= wwtp.funnel.start_time)),
+        "band_cost": closed_loop_cost(wwtp, traj, from_time=wwtp.funnel.start_time),
+        "backoff_multiplier": controller.ocp.backoff_multiplier,
+        **episode_diagnosis(wwtp, traj),
+    }
+    return traj, summary
+
+
+def compare_controllers(
+    run_dir: str | os.PathLike,
+    wwtp: WWTPSettings,
+    cl: ClosedLoopSettings,
+    seed: int = 0,
+    controllers: tuple[str, ...] | None = None,
+    progress: bool = True,
+) -> dict[str, dict[str, Any]]:
+    """Run every controller on the same realization; write ``closed_loop.json``, CSVs, figure.
+
+    Writes into ``run_dir``: ``closed_loop.json`` ({controller: summary}),
+    ``closed_loop/<controller>.csv`` (the trajectory) and ``figures/closed_loop.{png,svg}``.
+    Nothing is written until every controller has run and the figure is drawn.
+
+    Every summary records the ``seed``, ``days`` and ``settings_digest`` (of the plant
+    and closed-loop settings other than the controller list) it was computed with.
+    When ``closed_loop.json`` already holds other controllers:
+
+    - computed with the same settings, they are kept and the new ones merged in;
+    - computed with other settings, the new results go *beside* it, into
+      ``closed_loop-<digest>.json``, ``closed_loop-<digest>/`` and
+      ``figures/closed_loop-<digest>.*``, and ``closed_loop.json`` is left as it is.
+
+    Raises ``ComputationError`` (and writes nothing) if every MPC solve of a
+    controller failed: such a closed loop says nothing about the controller.
+    """
+    import hashlib
+    import io
+    import json
+    from types import SimpleNamespace
+
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    from bayesmpc.case_studies.wwtp.closed_loop_figure import closed_loop_figure
+    from bayesmpc.errors import ArtifactError, ComputationError
+    from bayesmpc.io import (
+        atomic_write_bytes,
+        atomic_write_text,
+        read_json,
+        to_jsonable,
+        write_json,
+    )
+
+    run_dir = Path(run_dir)
+    names = tuple(controllers or cl.controllers)
+    for name in names:
+        if name not in CONTROLLERS:
+            raise ValueError(
+                f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}"
+            )
+    check_int("seed", seed, minimum=0)
+    settings = {
+        "wwtp": wwtp.to_dict(),
+        "closed_loop": {k: v for k, v in cl.to_dict().items() if k != "controllers"},
+        "seed": seed,
+    }
+    digest = hashlib.sha256(json.dumps(to_jsonable(settings), sort_keys=True).encode()).hexdigest()[
+        :12
+    ]
+    models = load_models(run_dir)
+    results: dict[str, dict[str, Any]] = {}
+    trajectories: dict[str, Any] = {}
+    for name in tqdm(names, desc="closed loop", unit="controller", disable=not progress):
+        controller = build_controller(name, models, wwtp, cl)
+        traj, summary = run_episode(controller, name, wwtp, cl, seed, 0)
+        if summary["n_steps"] > 0 and summary["failures"] >= summary["n_steps"]:
+            raise ComputationError(
+                f"every one of the {summary['n_steps']} MPC solves of controller {name!r} "
+                "failed (damaged model parameters or an infeasible problem?); "
+                f"nothing was written to {run_dir}"
+            )
+        results[name] = {**summary, "seed": seed, "days": cl.days, "settings_digest": digest}
+        trajectories[name] = traj
+
+    path = run_dir / "closed_loop.json"
+    old: dict[str, Any] = {}
+    if path.exists():
+        try:
+            old = read_json(path)
+        except ArtifactError:
+            old = {}
+        old = old if isinstance(old, dict) else {}
+    others = {k: v for k, v in old.items() if k not in results}
+    compatible = {
+        k: v
+        for k, v in others.items()
+        if isinstance(v, dict) and v.get("settings_digest") == digest
+    }
+    beside = bool(others) and len(compatible) < len(others)
+    stem = f"closed_loop-{digest}" if beside else "closed_loop"
+    kept: dict[str, Any] = {}
+    for name in [] if beside else list(compatible):
+        csv = run_dir / "closed_loop" / f"{name}.csv"
+        if not csv.is_file():
+            continue
+        frame = pd.read_csv(csv)
+        kept[name] = SimpleNamespace(
+            t=frame["t"].to_numpy(float),
+            x=frame[list(NAMES[0])].to_numpy(float),
+            u=frame[list(NAMES[1])].to_numpy(float)[:-1],
+        )
+    fig = closed_loop_figure(wwtp, {**kept, **trajectories})  # may fail: nothing written yet
+    merged = {**({} if beside else compatible), **results}
+    merged = {k: merged[k] for k in [*(k for k in old if k in merged), *results] if k in merged}
+    (run_dir / stem).mkdir(parents=True, exist_ok=True)
+    for name, traj in trajectories.items():
+        atomic_write_text(run_dir / stem / f"{name}.csv", traj.to_pandas().to_csv(index=False))
+    (run_dir / "figures").mkdir(exist_ok=True)
+    for ext in ("png", "svg"):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext, bbox_inches="tight")
+        atomic_write_bytes(run_dir / "figures" / f"{stem}.{ext}", buf.getvalue())
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    write_json(run_dir / f"{stem}.json", dict(merged))
+    return results

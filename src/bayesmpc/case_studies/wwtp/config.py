@@ -1,0 +1,36 @@
+"""The case study's whole configuration: one TOML file, defaults from the spec."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from bayesmpc.case_studies.wwtp.calibration import CalibrationSettings
+from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
+from bayesmpc.case_studies.wwtp.data import DataSettings
+from bayesmpc.case_studies.wwtp.evaluate import EvaluationSettings
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings
+from bayesmpc.case_studies.wwtp.timing import TimingSettings
+from bayesmpc.case_studies.wwtp.train import TrainingSettings
+from bayesmpc.settings import Settings, setting
+
+
+@dataclass(frozen=True)
+class CaseStudyConfig(Settings):
+    """Every setting of the wastewater case study, grouped by stage."""
+
+    wwtp: WWTPSettings = setting(WWTPSettings(), "plant, disturbance, references and MPC weights")
+    data: DataSettings = setting(DataSettings(), "training-data generation")
+    training: TrainingSettings = setting(TrainingSettings(), "GP, sparse GP and BNN settings")
+    evaluation: EvaluationSettings = setting(
+        EvaluationSettings(), "test-set metrics, heat maps and open-loop step response"
+    )
+    closed_loop: ClosedLoopSettings = setting(ClosedLoopSettings(), "closed-loop comparison")
+    timing: TimingSettings = setting(TimingSettings(), "computation-time study (spec section 8)")
+    calibration: CalibrationSettings = setting(
+        CalibrationSettings(), "back-off calibration by campaigns (bayesmpc calibrate)"
+    )
+
+
+def load_config(path: str | None) -> CaseStudyConfig:
+    """The default configuration, overridden by the TOML file at ``path`` if given."""
+    return CaseStudyConfig() if path is None else CaseStudyConfig.from_toml(path)

@@ -1,0 +1,256 @@
+"""Training-data generation: nominal-MPC closed loops on the noisy Contois plant."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from bayesmpc import __version__
+from bayesmpc.case_studies.wwtp.case_study import NAMES, nominal_mpc, nominal_step, plant_step
+from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings
+from bayesmpc.control.solvers import SOLVERS
+from bayesmpc.errors import DataError, MissingInputError
+from bayesmpc.io import atomic_write_text, read_json, write_json
+from bayesmpc.settings import Settings, setting
+from bayesmpc.simulation.closed_loop import simulate
+from bayesmpc.simulation.noise import gaussian_noise
+from bayesmpc.validation import check_choice, check_int, check_positive
+
+COLUMNS = ("run", "k", "t", "X", "S", "F", "Sf", "X_next", "S_next", "d_X", "d_S", "split")
+
+
+@dataclass(frozen=True)
+class DataSettings(Settings):
+    """How the training data set is generated (spec section 4)."""
+
+    runs: int = setting(6, "number of closed-loop runs")
+    days: float = setting(70.0, "length of each run, d")
+    horizon: int = setting(80, "nominal MPC horizon N, steps")
+    test_fraction: float = setting(0.2, "fraction of transitions held out as the test set")
+    solver: str = setting("ipopt", "NLP solver of the nominal MPC")
+
+    def validate(self) -> None:
+        check_int("runs", self.runs, minimum=1)
+        check_positive("days", self.days)
+        check_int("horizon", self.horizon, minimum=1)
+        if not 0 < self.test_fraction < 1:
+            raise ValueError(f"test_fraction must lie in (0, 1), got {self.test_fraction}")
+        check_choice("solver", self.solver, SOLVERS)
+
+
+def run_realization(wwtp: WWTPSettings, seed: int, run: int) -> dict[str, Any]:
+    """References, influent and noise of run ``run`` of a campaign seeded by ``seed``."""
+    rng = np.random.default_rng([seed, run, 0])
+    a = wwtp.ref_spread
+    x_ref = np.array(wwtp.x_ref) * rng.uniform(1 - a, 1 + a, size=2)
+    influent = Influent.draw(wwtp.influent, rng)
+    return {"x_ref": x_ref, "influent": influent, "noise_seed": [seed, run, 1]}
+
+
+def generate_dataset(
+    wwtp: WWTPSettings, data: DataSettings, seed: int, progress: bool = True
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Simulate the data-generating closed loops; returns (transitions table, summary)."""
+    steps = round(data.days / wwtp.dt)
+    f = nominal_step(wwtp)
+    plant = plant_step(wwtp)
+    mpc = nominal_mpc(wwtp, data.horizon, solver=data.solver)
+    frames, solve_ms, failures = [], [], 0
+    tic = time.perf_counter()
+    for run in tqdm(range(data.runs), desc="generate-data", unit="run", disable=not progress):
+        real = run_realization(wwtp, seed, run)
+        mpc.set_reference(real["x_ref"], np.array(wwtp.u_ref))
+        mpc.reset()
+        noise = gaussian_noise(real["noise_seed"], steps, np.array(wwtp.noise_std))
+        influent = real["influent"]
+        traj = simulate(
+            plant,
+            mpc,
+            np.array(wwtp.x0),
+            steps,
+            wwtp.dt,
+            disturbance=lambda t, inf=influent: np.array([inf(t)]),
+            noise=noise,
+            state_min=np.zeros(2),
+            names=NAMES,
+        )
+        solve_ms.append(traj.solve_time_s * 1e3)
+        failures += traj.failures
+        x, u, p = traj.x[:-1], traj.u, traj.p
+        x_next = traj.x[1:]
+        f_pred = np.array(f.map(steps)(x.T, u.T, p.T)).T
+        d = x_next - f_pred
+        frames.append(
+            pd.DataFrame(
+                {
+                    "run": run,
+                    "k": np.arange(steps),
+                    "t": traj.t[:-1],
+                    "X": x[:, 0],
+                    "S": x[:, 1],
+                    "F": u[:, 0],
+                    "Sf": p[:, 0],
+                    "X_next": x_next[:, 0],
+                    "S_next": x_next[:, 1],
+                    "d_X": d[:, 0],
+                    "d_S": d[:, 1],
+                }
+            )
+        )
+    table = pd.concat(frames, ignore_index=True)
+    rng = np.random.default_rng([seed, 10_000])
+    n_test = round(data.test_fraction * len(table))
+    split = np.full(len(table), "train", dtype=object)
+    split[rng.permutation(len(table))[:n_test]] = "test"
+    table["split"] = split
+    solve = np.concatenate(solve_ms)
+    summary = {
+        "bayesmpc_version": __version__,
+        "seed": seed,
+        "settings": {"wwtp": wwtp.to_dict(), "data": data.to_dict()},
+        "n_points": len(table),
+        "n_train": int((split == "train").sum()),
+        "n_test": int(n_test),
+        "solver_failures": int(failures),
+        "median_solve_ms": float(np.median(solve)),
+        "generation_seconds": time.perf_counter() - tic,
+    }
+    return table[list(COLUMNS)], summary
+
+
+def write_dataset(directory: str | os.PathLike, table: pd.DataFrame, summary: dict) -> None:
+    """Write ``dataset.csv`` and ``dataset.json`` atomically into ``directory``.
+
+    Timing is kept out of ``dataset.json`` (it goes to ``dataset_timing.json``) so
+    that the same seed gives the same bytes.
+    """
+    directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise NotADirectoryError(f"--out {directory} exists and is not a directory")
+    directory.mkdir(parents=True, exist_ok=True)
+    timing = {k: summary[k] for k in ("median_solve_ms", "generation_seconds")}
+    meta = {k: v for k, v in summary.items() if k not in timing}
+    atomic_write_text(directory / "dataset.csv", table.to_csv(index=False, float_format="%.17g"))
+    write_json(directory / "dataset_timing.json", timing)
+    write_json(directory / "dataset.json", meta)
+
+
+NONNEGATIVE = ("t", "X", "S", "F", "Sf", "X_next", "S_next")
+"""Columns that are physically >= 0: time, concentrations (mg/L) and the flow (L/d)."""
+INTEGER = ("run", "k")
+"""Columns of non-negative integers: the run index and the step within the run."""
+SPLITS = ("train", "test")
+MIN_TRAIN_ROWS = 2
+MIN_TEST_ROWS = 1
+
+
+def _show(value: object) -> str:
+    if isinstance(value, float | np.floating):
+        return f"{float(value):g}"
+    return repr(value)
+
+
+def _where(csv: Path, column: str, index: int) -> str:
+    # Row numbers count data rows from 1; the file's line is one more (the header).
+    return f"{csv}: column {column!r}, row {index + 1} (line {index + 2})"
+
+
+def validate_table(table: pd.DataFrame, csv: Path) -> pd.DataFrame:
+    """Check a transitions table column by column; returns it with numeric columns as floats.
+
+    Checks: the columns of :data:`COLUMNS`; every value of the numeric columns a
+    finite number; ``run`` and ``k`` non-negative integers; the columns of
+    :data:`NONNEGATIVE` >= 0; ``split`` one of :data:`SPLITS`; at least
+    :data:`MIN_TRAIN_ROWS` training and :data:`MIN_TEST_ROWS` test rows. Every error
+    is a ``DataError`` naming the file, the column and the (first) bad row.
+    """
+    missing = [c for c in COLUMNS if c not in table.columns]
+    if missing:
+        raise DataError(f"{csv} lacks column(s) {', '.join(missing)}; expected {','.join(COLUMNS)}")
+    if table.columns.duplicated().any():
+        dup = sorted(set(table.columns[table.columns.duplicated()]))
+        raise DataError(f"{csv} has duplicate column(s) {', '.join(dup)}")
+    out = table.copy()
+    for column in COLUMNS:
+        if column == "split":
+            continue
+        raw = table[column]
+        values = pd.to_numeric(raw, errors="coerce").astype(float)
+        bad = np.flatnonzero(~np.isfinite(values.to_numpy()))
+        if bad.size:
+            i = int(bad[0])
+            got = raw.iloc[i]
+            what = "an empty value" if pd.isna(got) else f"{_show(got)}, not a finite number"
+            raise DataError(f"{_where(csv, column, i)} holds {what} ({bad.size} bad row(s))")
+        if column in NONNEGATIVE or column in INTEGER:
+            neg = np.flatnonzero(values.to_numpy() < 0)
+            if neg.size:
+                i = int(neg[0])
+                raise DataError(
+                    f"{_where(csv, column, i)} is {_show(values.iloc[i])}; {column} must be >= 0 "
+                    f"({neg.size} negative row(s))"
+                )
+        if column in INTEGER:
+            frac = np.flatnonzero(values.to_numpy() != np.round(values.to_numpy()))
+            if frac.size:
+                i = int(frac[0])
+                raise DataError(
+                    f"{_where(csv, column, i)} is {_show(values.iloc[i])}, not an integer"
+                )
+        out[column] = values.astype("int64") if column in INTEGER else values
+    split = table["split"]
+    unknown = np.flatnonzero(~split.isin(SPLITS).to_numpy())
+    if unknown.size:
+        i = int(unknown[0])
+        raise DataError(
+            f"{_where(csv, 'split', i)} is {split.iloc[i]!r}; expected one of "
+            f"{', '.join(SPLITS)} ({unknown.size} bad row(s))"
+        )
+    for name, minimum in (("train", MIN_TRAIN_ROWS), ("test", MIN_TEST_ROWS)):
+        n = int((split == name).sum())
+        if n < minimum:
+            raise DataError(f"{csv} has {n} {name!r} row(s); at least {minimum} are needed")
+    return out
+
+
+def load_dataset(directory: str | os.PathLike) -> tuple[pd.DataFrame, dict]:
+    """Read and validate a data set written by :func:`write_dataset`.
+
+    ``dataset.csv`` is checked by :func:`validate_table`, and its row and split counts
+    against ``dataset.json`` (a truncated or edited file is caught); every error is a
+    ``DataError`` naming the file, column and row.
+    """
+    directory = Path(directory)
+    csv = directory / "dataset.csv"
+    if not csv.is_file():
+        raise MissingInputError(f"no dataset.csv in {directory}; run `bayesmpc generate-data`")
+    try:
+        table = pd.read_csv(csv, dtype={"split": str}, keep_default_na=True)
+    except pd.errors.EmptyDataError as exc:
+        raise DataError(f"{csv} is empty") from exc
+    except (pd.errors.ParserError, UnicodeDecodeError, ValueError) as exc:
+        raise DataError(f"{csv} is not a readable CSV table: {' '.join(str(exc).split())}") from exc
+    if len(table) == 0:
+        raise DataError(f"{csv} has a header but no rows")
+    table = validate_table(table, csv)
+    meta = read_json(directory / "dataset.json")
+    if not isinstance(meta, dict):
+        raise DataError(f"{directory / 'dataset.json'} is not a JSON object")
+    for key, what, n in (
+        ("n_points", "rows", len(table)),
+        ("n_train", "'train' rows", int((table["split"] == "train").sum())),
+        ("n_test", "'test' rows", int((table["split"] == "test").sum())),
+    ):
+        if key in meta and meta[key] != n:
+            raise DataError(
+                f"{csv} has {n} {what} but {directory / 'dataset.json'} records "
+                f"{key} = {meta[key]!r}: the table was truncated or edited"
+            )
+    return table, meta

@@ -1,0 +1,110 @@
+import numpy as np
+import pytest
+
+from bayesmpc.case_studies.wwtp.closed_loop import (
+    CONTROLLERS,
+    ClosedLoopSettings,
+    band_violations,
+    compare_controllers,
+)
+from bayesmpc.case_studies.wwtp.plant import FunnelSettings, WWTPSettings
+from bayesmpc.io import read_json
+
+KEYS = (
+    "violations",
+    "max_violation",
+    "cost",
+    "total_time_s",
+    "median_step_ms",
+    "p90_step_ms",
+    "failures",
+    "soft_slack_max",
+)
+
+
+def test_every_controller_runs_a_short_closed_loop(trained_run):
+    wwtp = WWTPSettings(funnel=FunnelSettings(start_time=1.0))
+    cl = ClosedLoopSettings(days=2.0, horizon=8, controllers=CONTROLLERS, jit=False)
+    results = compare_controllers(trained_run, wwtp, cl, progress=False)
+    assert set(results) == set(CONTROLLERS)
+    on_disk = read_json(trained_run / "closed_loop.json")
+    for name in CONTROLLERS:
+        for key in KEYS:
+            assert key in on_disk[name]
+        # models trained on 6 days of data are poor at start-up: a few failed solves are
+        # allowed (each falls back to the shifted plan), but not most of them
+        assert on_disk[name]["failures"] <= on_disk[name]["n_steps"] // 4, name
+        assert (trained_run / "closed_loop" / f"{name}.csv").is_file()
+    assert (trained_run / "figures" / "closed_loop.png").stat().st_size > 10_000
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="needs a trained 'gp' model"):
+        compare_controllers(
+            tmp_path,
+            WWTPSettings(),
+            ClosedLoopSettings(days=1.0),
+            controllers=("smpc-gp",),
+            progress=False,
+        )
+
+
+def test_unknown_controller():
+    with pytest.raises(ValueError, match="unknown controller"):
+        ClosedLoopSettings(controllers=("mpc-xyz",))
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("tightening", "second-order"),
+        ("hessian", "bfgs"),
+        ("learned_mean", "gp"),
+        ("passes", 0),
+        ("probability", 1.0),
+        ("horizon", 0),
+    ],
+)
+def test_bad_closed_loop_settings(field, value):
+    with pytest.raises(ValueError, match=field):
+        ClosedLoopSettings(**{field: value})
+
+
+def test_band_violation_distance():
+    w = WWTPSettings()
+    t = np.array([10.0, 40.0, 40.0, 40.0])
+    lo = (w.x_ref[0] - 20) * np.tanh(0.1 * 40 + 0.01)
+    X = np.array([5.0, lo - 3.0, lo + 1.0, 2000.0])
+    v = band_violations(w, t, X)
+    assert v[0] == 0 and v[1] == pytest.approx(3.0) and v[2] == 0 and v[3] > 900
+
+
+def test_known_forecast_gives_the_stochastic_mpc_the_true_influent(trained_run):
+    from bayesmpc.case_studies.wwtp.closed_loop import (
+        InfluentForecastSettings,
+        build_controller,
+        load_models,
+        realization,
+        run_episode,
+    )
+    from bayesmpc.disturbances.base import KnownFuture
+
+    wwtp = WWTPSettings(funnel=FunnelSettings(start_time=1.0))
+    cl = ClosedLoopSettings(
+        days=1.0, horizon=8, jit=False, forecast=InfluentForecastSettings(model="known")
+    )
+    ctrl = build_controller("smpc-gp", load_models(trained_run), wwtp, cl)
+    assert isinstance(ctrl.disturbance, KnownFuture)
+    run_episode(ctrl, "smpc-gp", wwtp, cl, seed=5, run=1)
+    influent, _ = realization(wwtp, 5, 1, 8)
+    times = np.array([0.5, 1.0, 2.0])
+    fc = ctrl.disturbance.forecast(times)
+    np.testing.assert_allclose(np.ravel(fc.mean), influent(times))
+    assert np.all(np.asarray(fc.cov) == 0.0)
+
+
+def test_bad_forecast_model():
+    from bayesmpc.case_studies.wwtp.closed_loop import InfluentForecastSettings
+
+    with pytest.raises(ValueError, match="model must be one of"):
+        InfluentForecastSettings(model="arima")

@@ -1,0 +1,94 @@
+import numpy as np
+import pytest
+
+from bayesmpc.case_studies.wwtp.case_study import nominal_step
+from bayesmpc.case_studies.wwtp.cli import main
+from bayesmpc.case_studies.wwtp.data import DataSettings, load_dataset
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data")
+    assert (
+        main(
+            [
+                "generate-data",
+                "--out",
+                str(out),
+                "--runs",
+                "2",
+                "--days",
+                "3",
+                "--seed",
+                "7",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    return out
+
+
+def test_dataset_columns_and_split(small_data):
+    table, meta = load_dataset(small_data)
+    for col in ("run", "k", "t", "X", "S", "F", "Sf", "d_X", "d_S", "split"):
+        assert col in table.columns
+    assert len(table) == 2 * 24 == meta["n_points"]
+    assert meta["n_test"] == round(0.2 * len(table)) == int((table["split"] == "test").sum())
+    assert meta["seed"] == 7 and meta["settings"]["data"]["runs"] == 2
+
+
+def test_label_recomputes_from_row(small_data):
+    table, _ = load_dataset(small_data)
+    f = nominal_step(WWTPSettings())
+    for _, row in table.sample(10, random_state=0).iterrows():
+        pred = np.array(f([row.X, row.S], row.F, row.Sf)).ravel()
+        assert row.X_next - pred[0] == pytest.approx(row.d_X, abs=1e-9)
+        assert row.S_next - pred[1] == pytest.approx(row.d_S, abs=1e-9)
+
+
+def test_dataset_is_deterministic(small_data, tmp_path):
+    assert (
+        main(
+            [
+                "generate-data",
+                "--out",
+                str(tmp_path),
+                "--runs",
+                "2",
+                "--days",
+                "3",
+                "--seed",
+                "7",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    for name in ("dataset.csv", "dataset.json"):
+        assert (tmp_path / name).read_bytes() == (small_data / name).read_bytes()
+
+
+def test_out_is_a_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(SystemExit):
+        main(["generate-data", "--out", str(f)])
+    assert "not a directory" in capsys.readouterr().err
+
+
+def test_bad_data_settings():
+    with pytest.raises(ValueError, match="runs"):
+        DataSettings(runs=0)
+    with pytest.raises(ValueError, match="solver"):
+        DataSettings(solver="nope")
+    with pytest.raises(ValueError, match="test_fraction"):
+        DataSettings(test_fraction=1.0)
+
+
+def test_cli_help(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    assert "generate-data" in capsys.readouterr().out
