@@ -477,3 +477,15 @@ def test_calibration_without_a_meeting_gamma_keeps_the_smallest_bound():
         closest_gamma([{"gamma": 0.5, "bound_value": None}, {"gamma": 1.0, "bound_value": None}])
         == 1.0
     )
+
+
+def test_default_episode_keeps_its_fingerprint_across_the_package_move():
+    """Campaigns run before the move (as bayesmpc.experiments) stay resumable."""
+    from bayesmpc.case_studies.wwtp.campaign import closed_loop_episode
+
+    # campaign_fingerprint({"a": 1}, "models-digest", closed_loop_episode) on commit 8f88cbc
+    assert campaign_fingerprint({"a": 1}, "models-digest", closed_loop_episode) == (
+        "dbdab84874f77bb0"
+    )
+    other = functools.partial(fake_episode, marker_dir="x")
+    assert campaign_fingerprint({"a": 1}, "models-digest", other) != "dbdab84874f77bb0"

@@ -64,11 +64,20 @@ def closed_loop_episode(
     return summary
 
 
-# The campaign fingerprint names the episode function by ``module.qualname``: the default
-# episode keeps the name it had before the campaign module became a package, so the
-# runs.jsonl of earlier campaigns stays resumable. The package re-exports it under that
-# name, which is also the reference Dask pickles it by.
+# Dask pickles the default episode by reference: the package re-exports it under this name.
 closed_loop_episode.__module__ = "bayesmpc.case_studies.wwtp.campaign"
+
+LEGACY_EPISODE_NAMES = {
+    "bayesmpc.case_studies.wwtp.campaign.closed_loop_episode": (
+        "bayesmpc.experiments.campaign.closed_loop_episode"
+    ),
+}
+"""Episode names as campaigns fingerprinted them before the case study became a package.
+
+The fingerprint names the episode function by ``module.qualname``; the default episode
+is fingerprinted under its earlier name so that the ``runs.jsonl`` of earlier campaigns
+stays resumable (the summaries record its current name).
+"""
 
 
 @dataclass(frozen=True)
@@ -103,4 +112,6 @@ def campaign_fingerprint(
 
     The episode's settings (``functools.partial`` arguments) are not included.
     """
-    return fingerprint(config=config_dict, models=models_digest, episode=callable_name(episode_fn))
+    name = callable_name(episode_fn)
+    episode = LEGACY_EPISODE_NAMES.get(name, name)
+    return fingerprint(config=config_dict, models=models_digest, episode=episode)
