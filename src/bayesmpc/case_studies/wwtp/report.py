@@ -9,16 +9,13 @@ of the plain-language reading is computed from the numbers.
 
 from __future__ import annotations
 
-import base64
-import html
-import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bayesmpc.io import atomic_write_text, read_json
+from bayesmpc.io import read_json
+from bayesmpc.report.document import Block, Figure, Table, fmt, write_document
 
 MODEL_LABELS = {"gp": "GP", "sparse-gp": "sparse GP", "bnn": "BNN"}
 FIGURE_CAPTIONS = {
@@ -69,81 +66,6 @@ SECTION_FIGURES = {
     "closed_loop": ("closed_loop",),
     "timing": ("timing",),
 }
-
-CSS = """
-:root { --fg: #1f2328; --muted: #57606a; --line: #d0d7de; --bg-alt: #f6f8fa;
-        --accent: #0b5cad; }
-* { box-sizing: border-box; }
-body { margin: 0; color: var(--fg); background: #fff;
-       font: 16px/1.55 -apple-system, "Segoe UI", "Helvetica Neue", Arial, sans-serif; }
-main { max-width: 1000px; margin: 0 auto; padding: 2rem 1.5rem 4rem; }
-h1 { font-size: 1.9rem; margin: 0 0 .2rem; }
-h2 { font-size: 1.35rem; margin: 2.4rem 0 .6rem; padding-bottom: .25rem;
-     border-bottom: 1px solid var(--line); }
-h3 { font-size: 1.05rem; margin: 1.3rem 0 .3rem; }
-p.meta { color: var(--muted); margin: 0 0 1.2rem; }
-.note { background: #fff8c5; border: 1px solid #d4a72c; border-radius: 6px;
-        padding: .6rem .9rem; }
-ul { padding-left: 1.3rem; } li { margin: .25rem 0; }
-table { border-collapse: collapse; margin: .35rem 0 1.2rem; font-size: .92rem;
-        font-variant-numeric: tabular-nums; }
-p.caption { color: var(--muted); font-size: .92rem; margin: 1.2rem 0 0; }
-th, td { padding: .3rem .7rem; border-bottom: 1px solid var(--line); }
-th { background: var(--bg-alt); text-align: left; font-weight: 600; }
-td.num, th.num { text-align: right; }
-td { white-space: nowrap; }
-tbody tr:nth-child(even) { background: #fbfcfd; }
-figure { margin: 1.2rem 0 2rem; }
-figure img { max-width: 100%; height: auto; border: 1px solid var(--line); border-radius: 4px; }
-figcaption { color: var(--muted); font-size: .92rem; margin-top: .35rem; }
-code { font-family: ui-monospace, SFMono-Regular, Menlo, monospace; font-size: .88em;
-       background: var(--bg-alt); padding: .05rem .25rem; border-radius: 3px; }
-"""
-
-
-# -- document model ---------------------------------------------------------------------------
-@dataclass
-class Table:
-    """A table: header cells, rows of cells, which columns are numeric, a caption."""
-
-    caption: str
-    header: Sequence[str]
-    rows: list[Sequence[str]]
-    numeric: Sequence[bool] = field(default_factory=list)
-
-
-@dataclass
-class Figure:
-    """A PNG file under the report directory and its caption."""
-
-    path: Path
-    caption: str
-
-
-Block = tuple[str, Any]
-"""``("h2" | "h3" | "p" | "note" | "ul", text or list) | ("table", Table) | ("figure", Figure)``."""
-
-
-# -- number formatting ------------------------------------------------------------------------
-def fmt(value: Any, digits: int = 3) -> str:
-    """A number for a table: ``digits`` significant digits, integers as is, ``–`` if missing."""
-    if value is None:
-        return "–"
-    if isinstance(value, bool):
-        return "yes" if value else "no"
-    if isinstance(value, int):
-        return f"{value:,}".replace(",", " ") if abs(value) >= 10_000 else str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return "–"
-        if value != 0 and (abs(value) >= 1e6 or abs(value) < 1e-4):
-            return f"{value:.{digits - 1}e}"
-        if abs(value) >= 10**digits:
-            return f"{value:.0f}"
-        return f"{value:#.{digits}g}".rstrip(".")
-    if isinstance(value, list | tuple):
-        return ", ".join(fmt(v, digits) for v in value)
-    return str(value)
 
 
 def _fixed(value: float | None, decimals: int = 1) -> str:
@@ -862,106 +784,8 @@ def build_document(out_dir: Path, results: Mapping[str, Any], quick: bool) -> li
     return blocks
 
 
-# -- rendering ------------------------------------------------------------------------------------
-def _html_table(t: Table) -> str:
-    num = list(t.numeric) + [False] * (len(t.header) - len(t.numeric))
-    cls = [' class="num"' if n else "" for n in num]
-    head = "".join(f"<th{c}>{html.escape(h)}</th>" for h, c in zip(t.header, cls, strict=True))
-    body = "".join(
-        "<tr>"
-        + "".join(f"<td{c}>{html.escape(v)}</td>" for v, c in zip(r, cls, strict=True))
-        + "</tr>"
-        for r in t.rows
-    )
-    return (
-        f'<p class="caption">{html.escape(t.caption)}</p>'
-        f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-    )
-
-
-def render_html(blocks: Sequence[Block]) -> str:
-    """Self-contained HTML of the report (figures embedded as base64 PNG)."""
-    parts = []
-    for kind, content in blocks:
-        if kind in ("h1", "h2", "h3"):
-            parts.append(f"<{kind}>{html.escape(content)}</{kind}>")
-        elif kind == "meta":
-            parts.append(f'<p class="meta">{html.escape(content)}</p>')
-        elif kind == "p":
-            parts.append(f"<p>{html.escape(content)}</p>")
-        elif kind == "note":
-            parts.append(f'<p class="note">{html.escape(content)}</p>')
-        elif kind == "ul":
-            parts.append("<ul>" + "".join(f"<li>{html.escape(i)}</li>" for i in content) + "</ul>")
-        elif kind == "table":
-            parts.append(_html_table(content))
-        elif kind == "figure":
-            data = base64.b64encode(content.path.read_bytes()).decode("ascii")
-            alt = html.escape(content.path.stem.replace("_", " "))
-            parts.append(
-                f'<figure><img alt="{alt}" src="data:image/png;base64,{data}">'
-                f"<figcaption>{html.escape(content.caption)}</figcaption></figure>"
-            )
-    body = "\n".join(parts)
-    return (
-        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-        '<meta name="viewport" content="width=device-width, initial-scale=1">'
-        f"<title>Wastewater case study: reproduction report</title><style>{CSS}</style>"
-        f"</head><body><main>\n{body}\n</main></body></html>\n"
-    )
-
-
-def _md_cell(text: str) -> str:
-    return text.replace("|", "\\|")
-
-
-def render_markdown(blocks: Sequence[Block], out_dir: Path) -> str:
-    """Markdown of the report; figures link to their PNG files relative to ``out_dir``."""
-    lines: list[str] = []
-    for kind, content in blocks:
-        if kind == "h1":
-            lines += [f"# {content}", ""]
-        elif kind == "h2":
-            lines += [f"## {content}", ""]
-        elif kind == "h3":
-            lines += [f"### {content}", ""]
-        elif kind in ("meta", "p"):
-            lines += [content, ""]
-        elif kind == "note":
-            lines += [f"> **Note.** {content}", ""]
-        elif kind == "ul":
-            lines += [*(f"- {i}" for i in content), ""]
-        elif kind == "table":
-            t: Table = content
-            num = list(t.numeric) + [False] * (len(t.header) - len(t.numeric))
-            lines += [
-                f"*{t.caption}*",
-                "",
-                "| " + " | ".join(_md_cell(h) for h in t.header) + " |",
-                "|" + "|".join("---:" if n else "---" for n in num) + "|",
-                *("| " + " | ".join(_md_cell(v) for v in r) + " |" for r in t.rows),
-                "",
-            ]
-        elif kind == "figure":
-            rel = os.path.relpath(content.path, out_dir)
-            lines += [
-                f"![{content.caption}]({Path(rel).as_posix()})",
-                "",
-                f"*{content.caption}*",
-                "",
-            ]
-    return "\n".join(lines)
-
-
 def write_report(
     out_dir: str | os.PathLike, results: Mapping[str, Any], quick: bool = False
 ) -> tuple[Path, Path]:
     """Write ``out_dir/report.html`` and ``out_dir/report.md``; returns both paths."""
-    out_dir = Path(out_dir)
-    if not out_dir.is_dir():
-        raise NotADirectoryError(f"report directory {out_dir} does not exist")
-    blocks = build_document(out_dir, results, quick)
-    html_path, md_path = out_dir / "report.html", out_dir / "report.md"
-    atomic_write_text(md_path, render_markdown(blocks, out_dir))
-    atomic_write_text(html_path, render_html(blocks))
-    return html_path, md_path
+    return write_document(out_dir, build_document(Path(out_dir), results, quick))
