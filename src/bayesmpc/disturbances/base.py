@@ -83,7 +83,7 @@ class ConstantForecast:
 
     Example
     -------
-    An influent concentration of 5500 mg/L measured at t = 0 d, forecast at 0 and 0.125 d:
+    A feed pressure of 5500 kPa measured at t = 0 h, forecast at 0 and 0.125 h:
 
     >>> import numpy as np
     >>> from bayesmpc import ConstantForecast

@@ -40,11 +40,11 @@ class TimeKernel:
 
     Example
     -------
-    A channel in mg/L with a 100 mg/L prior standard deviation and a 2 d lengthscale:
+    A channel in kPa with a 100 kPa prior standard deviation and a 2 h lengthscale:
 
     >>> from bayesmpc import TimeKernel
     >>> k = TimeKernel(variance=1e4, lengthscale=2.0, mean=5500.0)
-    >>> k([0.0], [0.0, 2.0]).round(1).tolist()  # covariances in (mg/L)²
+    >>> k([0.0], [0.0, 2.0]).round(1).tolist()  # covariances in kPa²
     [[10000.0, 6065.3]]
     """
 
@@ -116,8 +116,8 @@ class GaussianProcessForecast:
 
     Example
     -------
-    Eight measurements of a rising influent concentration (mg/L) every 0.125 d, then
-    the forecast at 1 and 1.5 d: a mean (mg/L) and its covariance ((mg/L)²).
+    Eight measurements of a rising feed pressure (kPa) every 0.125 h, then the forecast
+    at 1 and 1.5 h: a mean (kPa) and its covariance (kPa²).
 
     >>> import numpy as np
     >>> from bayesmpc import GaussianProcessForecast, TimeKernel

@@ -1,6 +1,6 @@
 """Medians of per-step times with bootstrap intervals, and the size where a curve crosses a level.
 
-Used by the computation-time study (:mod:`bayesmpc.case_studies.wwtp.timing`): the step time
+Used by computation-time studies (e.g. the case study's, in ``bayesmpc reproduce``): the step time
 of the stochastic MPC with an exact GP grows with the GP's training points n, the
 BNN's does not; the *crossover* is the size from which on the GP costs more.
 

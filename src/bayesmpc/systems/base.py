@@ -1,8 +1,8 @@
 """Dynamical systems described by CasADi expressions, and their discretization.
 
 A :class:`System` is a continuous-time ODE ``dx/dt = rhs(x, u, p)`` with named
-states, inputs and parameters. Time is in the system's own unit (days for the
-wastewater plant). Nothing here knows any particular system.
+states, inputs and parameters. Time is in the system's own unit (days, seconds, ...).
+Nothing here knows any particular system.
 """
 
 from __future__ import annotations
