@@ -794,7 +794,8 @@ def _band_plots(
     F_range: tuple[float, float],
     fig_dir: Path,
 ) -> list[Path]:
-    from bayesmpc.report.figures import save_figure, step_bands_figure, step_targets_figure
+    from bayesmpc.case_studies.wwtp.step_figures import step_bands_figure, step_targets_figure
+    from bayesmpc.report.figures import save_figure
 
     paths = []
     for state in OUTPUTS:

@@ -244,6 +244,7 @@ def _write_figure(
         t[window],
         funnel_bounds(config.wwtp, t[window])[0],
         target=summary["target_violation_rate"],
+        ylabel="biomass X [mg/L]",
     )
     (run_dir / name).mkdir(parents=True, exist_ok=True)
     paths = save_figure(fig, run_dir / name / "campaign")
