@@ -30,11 +30,11 @@ import numpy as np
 from feasibility_oracle import steady_state_max_biomass_per_sf
 from tqdm.auto import tqdm
 
-from bayesmpc.experiments.closed_loop import realization
+from bayesmpc.case_studies.wwtp.closed_loop import realization
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings, contois_plant, funnel_bounds
 from bayesmpc.io import write_json
 from bayesmpc.simulation.oracle import LeastViolationPlanner
 from bayesmpc.systems.base import discretize
-from bayesmpc.systems.wwtp import WWTPSettings, contois_plant, funnel_bounds
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -455,7 +455,7 @@ def test_real_closed_loop_episode_in_a_campaign(run_dir, tmp_path, cluster):
 
 
 def test_references_need_no_trained_model():
-    from bayesmpc.experiments.campaign.runner import required_kind
+    from bayesmpc.case_studies.wwtp.campaign.runner import required_kind
 
     assert required_kind("smpc-gp") == "gp" and required_kind("hybrid-sparse-gp") == "sparse-gp"
     assert required_kind("nominal") is None
