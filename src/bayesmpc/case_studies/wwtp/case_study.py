@@ -29,6 +29,11 @@ def nominal_step(settings: WWTPSettings) -> ca.Function:
     return discretize(monod_model(settings.plant), settings.dt, "rk4", settings.rk4_substeps)
 
 
+def plant_model_step(settings: WWTPSettings) -> ca.Function:
+    """True Contois plant discretized like the nominal model (RK4): a controller's model."""
+    return discretize(contois_plant(settings.plant), settings.dt, "rk4", settings.rk4_substeps)
+
+
 def plant_step(settings: WWTPSettings) -> ca.Function:
     """True Contois plant integrated by CVODES over one sampling interval."""
     return reference_integrator(contois_plant(settings.plant), settings.dt)

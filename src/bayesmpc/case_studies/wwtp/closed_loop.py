@@ -19,10 +19,11 @@ from bayesmpc.case_studies.wwtp.case_study import (
     NAMES,
     band_bounds,
     nominal_step,
+    plant_model_step,
     plant_step,
     tracking_ocp,
 )
-from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, contois_plant, funnel_bounds
+from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, funnel_bounds
 from bayesmpc.control.feedback import linearize, lqr_gain
 from bayesmpc.control.hybrid import HybridModel, state_features
 from bayesmpc.control.mpc import MPC
@@ -41,7 +42,6 @@ from bayesmpc.simulation.diagnosis import (
 )
 from bayesmpc.simulation.noise import gaussian_noise
 from bayesmpc.simulation.trajectory import Trajectory
-from bayesmpc.systems.base import discretize
 from bayesmpc.validation import check_int, check_nonnegative, check_positive, check_probability
 
 KIND_OF = {"gp": "gp", "sparse-gp": "sparse-gp", "bnn": "bnn"}
@@ -279,14 +279,12 @@ def build_controller(
     if name == "nominal":
         step = nominal_step(wwtp)
     elif name == CLAIRVOYANT:
-        step = discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", wwtp.rk4_substeps)
+        step = plant_model_step(wwtp)
         disturbance = KnownFuture(1)
     else:
         if name == PERFECT_MODEL:
             hm = HybridModel.known(
-                discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", wwtp.rk4_substeps),
-                B=np.eye(2),
-                sigma_w=np.array(wwtp.noise_std) ** 2,
+                plant_model_step(wwtp), B=np.eye(2), sigma_w=np.array(wwtp.noise_std) ** 2
             )
         else:
             hm = hybrid_model(wwtp, _model_for(name, models), cl.caution)
