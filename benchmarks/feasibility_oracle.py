@@ -45,6 +45,26 @@ def steady_state_max_biomass_per_sf(wwtp: WWTPSettings) -> float:
     return float(x_per_sf.max())
 
 
+def oracle_step(wwtp: WWTPSettings):
+    """The oracles' plant: the true Contois model, RK4 with 4 substeps per sampling interval."""
+    return discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", 4)
+
+
+def least_violation_planner(wwtp: WWTPSettings, steps: int) -> LeastViolationPlanner:
+    """The least-violation planner over ``steps`` steps of :func:`oracle_step`, biomass band."""
+    return LeastViolationPlanner(
+        oracle_step(wwtp),
+        steps,
+        0,
+        wwtp.u_lb,
+        wwtp.u_ub,
+        wwtp.x_lb,
+        wwtp.x_ub,
+        wwtp.x_scale,
+        wwtp.u_scale,
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=2, help="campaign seed of the realizations")
@@ -59,17 +79,7 @@ def main() -> None:
     lo_b, hi_b = np.where(band, lo, -np.inf), np.where(band, hi, np.inf)
     c = steady_state_max_biomass_per_sf(wwtp)
     tic = time.perf_counter()
-    planner = LeastViolationPlanner(
-        discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", 4),
-        n,
-        0,
-        wwtp.u_lb,
-        wwtp.u_ub,
-        wwtp.x_lb,
-        wwtp.x_ub,
-        wwtp.x_scale,
-        wwtp.u_scale,
-    )
+    planner = least_violation_planner(wwtp, n)
     build_s = time.perf_counter() - tic
     steady, unavoidable, failed, worst = [], [], 0, 0.0
     for run in tqdm(range(args.runs), desc="oracle", unit="run"):

@@ -26,15 +26,19 @@ import platform
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
-from feasibility_oracle import steady_state_max_biomass_per_sf
+from feasibility_oracle import (
+    least_violation_planner,
+    oracle_step,
+    steady_state_max_biomass_per_sf,
+)
 from tqdm.auto import tqdm
 
 from bayesmpc.case_studies.wwtp.closed_loop import realization
-from bayesmpc.case_studies.wwtp.plant import WWTPSettings, contois_plant, funnel_bounds
+from bayesmpc.case_studies.wwtp.plant import WWTPSettings, funnel_bounds
 from bayesmpc.io import write_json
 from bayesmpc.simulation.oracle import LeastViolationPlanner
-from bayesmpc.systems.base import discretize
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -57,6 +61,7 @@ def hard_runs(wwtp: WWTPSettings, seed: int, runs: int, days: float) -> list[int
 def receding_violations(
     wwtp: WWTPSettings,
     planner: LeastViolationPlanner,
+    step: ca.Function,
     seed: int,
     run: int,
     days: float,
@@ -66,7 +71,6 @@ def receding_violations(
     H, dt = planner.steps, wwtp.dt
     n = round(days / dt)
     influent, _ = realization(wwtp, seed, run, n)
-    step = discretize(contois_plant(wwtp.plant), dt, "rk4", 4)
     k0 = round((wwtp.funnel.start_time - lead) / dt)
     x = np.array(wwtp.x_ref)
     guess = np.full((H, 1), wwtp.u_ref[0])
@@ -107,21 +111,12 @@ def main() -> None:
     runs = hard_runs(wwtp, args.seed, args.runs, args.days)[: args.max_runs]
     n_band = round((args.days - wwtp.funnel.start_time) / wwtp.dt) + 1
     rows = []
+    step = oracle_step(wwtp)
     for H in horizons:
-        planner = LeastViolationPlanner(
-            discretize(contois_plant(wwtp.plant), wwtp.dt, "rk4", 4),
-            H,
-            0,
-            wwtp.u_lb,
-            wwtp.u_ub,
-            wwtp.x_lb,
-            wwtp.x_ub,
-            wwtp.x_scale,
-            wwtp.u_scale,
-        )
+        planner = least_violation_planner(wwtp, H)
         per_run, failed = {}, 0
         for run in tqdm(runs, desc=f"receding oracle H={H}", unit="run"):
-            v, f = receding_violations(wwtp, planner, args.seed, run, args.days, args.lead)
+            v, f = receding_violations(wwtp, planner, step, args.seed, run, args.days, args.lead)
             per_run[str(run)], failed = v, failed + f
         total = sum(per_run.values())
         rows.append(

@@ -234,8 +234,17 @@ def load_models(run_dir: str | os.PathLike) -> dict[str, IndependentOutputs]:
     }
 
 
+def model_kind(name: str) -> str | None:
+    """The trained model kind controller ``name`` needs (``hybrid-gp`` → ``gp``); ``None``
+    for nominal and for the references that learn nothing (``clairvoyant``, ``smpc-true``)."""
+    kind = name.split("-", 1)[1] if "-" in name else None
+    return kind if kind in known_kinds() else None
+
+
 def _model_for(name: str, models: dict[str, IndependentOutputs]) -> IndependentOutputs:
-    kind = name.split("-", 1)[1]
+    kind = model_kind(name)
+    if kind is None:
+        raise ValueError(f"controller {name!r} uses no trained model")
     if kind not in models:
         raise ValueError(
             f"controller {name!r} needs a trained {kind!r} model; run `bayesmpc train --model {kind}`"

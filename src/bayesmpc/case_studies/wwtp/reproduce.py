@@ -203,7 +203,9 @@ def _timing_stage(out: Path, cfg: CaseStudyConfig, seed: int, progress: bool, jo
 
 
 def _closed_loop_kinds(cfg: CaseStudyConfig) -> list[str]:
-    kinds = {name.split("-", 1)[1] for name in cfg.closed_loop.controllers if "-" in name}
+    from bayesmpc.case_studies.wwtp.closed_loop import model_kind
+
+    kinds = {model_kind(name) for name in cfg.closed_loop.controllers}
     return [k for k in MODEL_KINDS if k in kinds]
 
 

@@ -67,10 +67,9 @@ def _known_controllers() -> tuple[str, ...]:
 def required_kind(controller: str) -> str | None:
     """The model kind a controller needs (``hybrid-gp`` → ``gp``); ``None`` for nominal and
     for the references that learn nothing (``clairvoyant``, ``smpc-true``)."""
-    from bayesmpc.learning.registry import known_kinds
+    from bayesmpc.case_studies.wwtp.closed_loop import model_kind
 
-    kind = controller.split("-", 1)[1] if "-" in controller else None
-    return kind if kind in known_kinds() else None
+    return model_kind(controller)
 
 
 def _check_controllers(
