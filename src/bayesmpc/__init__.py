@@ -42,6 +42,8 @@ _EXPORTS: dict[str, str] = {
     "state_features": "bayesmpc.control.hybrid",
     "CovariancePropagation": "bayesmpc.control.propagation",
     "TrackingOCP": "bayesmpc.control.ocp",
+    "coarse_grid": "bayesmpc.control.coarse",
+    "repeat_step": "bayesmpc.control.coarse",
     "MPC": "bayesmpc.control.mpc",
     "lqr_gain": "bayesmpc.control.feedback",
     "linearize": "bayesmpc.control.feedback",

@@ -127,7 +127,11 @@ class HybridModel:
 
         The hybrid model with the learned mean replaced by its first-order Taylor
         expansion around the features ``z_bar`` (``jac_bar`` column-major, nd × nz).
+        Built once per model.
         """
+        cached = self.__dict__.get("_affine_step")
+        if cached is not None:
+            return cached
         nx, nu, npar = (self.nominal.size1_in(i) for i in range(3))
         nd, nz = self.n_mismatch, self.n_features
         x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
@@ -135,13 +139,15 @@ class HybridModel:
         J = ca.reshape(jb, nd, nz)
         d = mb + J @ (self.feature_map(x, u) - zb)
         x_next = self.nominal(x, u, p) + ca.DM(self.B) @ d
-        return ca.Function(
+        fn = ca.Function(
             "affine_hybrid_step",
             [x, u, p, mb, jb, zb],
             [x_next],
             ["x", "u", "p", "mean", "jac", "z"],
             ["x_next"],
         )
+        object.__setattr__(self, "_affine_step", fn)
+        return fn
 
     def propagation(self, K: np.ndarray | None = None) -> CovariancePropagation:
         """The linearized covariance recursion of this model (optional feedback gain ``K``)."""

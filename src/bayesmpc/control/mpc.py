@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from bayesmpc.control.coarse import segments
 from bayesmpc.control.ocp import TrackingOCP, transcribe
 from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
@@ -327,14 +328,15 @@ class MPC:
     def _stage_parameters(self, p: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray | None]:
         """Each stage's parameters (N, np) and their covariance (or ``None``).
 
-        With a disturbance model: its forecast at the stage times ``t + k dt``, given
+        With a disturbance model: its forecast at the stages' start times (``t + k dt``
+        without coarse stages; held over a coarse stage), given
         everything measured up to ``p`` at ``t``; without: ``p`` at every stage.
         """
         N = self.ocp.horizon
         if self.disturbance is None:
             return np.tile(p, (N, 1)), None
         self.disturbance.observe(t, p)
-        fc = self.disturbance.forecast(t + self.dt * np.arange(N))
+        fc = self.disturbance.forecast(t + self.dt * self.ocp.node_offsets[:-1])
         mean = np.asarray(fc.mean, dtype=float).reshape(N, self.ocp.np)
         if not np.all(np.isfinite(mean)):
             raise FloatingPointError(f"disturbance forecast is not finite at t = {t}")
@@ -351,8 +353,20 @@ class MPC:
         needs_sigma = ocp.propagation is not None and not ocp.covariance_in_nlp
         if ocp.linearized is None and not needs_sigma:
             return None
-        prop = ocp.propagation if ocp.propagation is not None else ocp.linearized.propagation()
-        return prop.plan_terms(ocp.horizon, jit=self.jit)
+        parts = []
+        for m, start, stop in segments(ocp.steps):
+            _, prop, lin = ocp.stage_models(m)
+            prop = prop if prop is not None else lin.propagation()
+            parts.append((slice(start, stop), prop.plan_terms(stop - start, jit=self.jit)))
+        if len(parts) == 1:
+            return parts[0][1]
+
+        def terms(X: np.ndarray, U: np.ndarray, P: np.ndarray) -> list[np.ndarray]:
+            """Each segment's mapped terms on its columns, joined stage by stage."""
+            outs = [fn(X[:, k], U[:, k], P[:, k]) for k, fn in parts]
+            return [np.hstack([np.asarray(o[i]) for o in outs]) for i in range(len(outs[0]))]
+
+        return terms
 
     def _plan_terms(self, w0: np.ndarray, stage_p: np.ndarray) -> tuple[np.ndarray, ...] | None:
         """Learned mean, Jacobian, variance and closed-loop Jacobians along the initial guess.
@@ -415,7 +429,7 @@ class MPC:
         lay, ocp = self.layout, self.ocp
         lbg, ubg = self._lbg, self._ubg  # dynamics: equality 0
         if ocp.ns:
-            times = t + self.dt * np.arange(ocp.horizon + 1)
+            times = t + self.dt * ocp.node_offsets
             if self.soft_bounds is None:
                 lo = np.full((ocp.horizon + 1, ocp.ns), -np.inf)
                 hi = np.full((ocp.horizon + 1, ocp.ns), np.inf)

@@ -19,6 +19,7 @@ import casadi as ca
 import numpy as np
 from scipy.stats import norm
 
+from bayesmpc.control.coarse import check_stage_steps, coarsened, repeat_step
 from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.control.propagation import CovariancePropagation, sym_from_vech
 from bayesmpc.validation import check_int, check_nonnegative
@@ -62,6 +63,12 @@ class TrackingOCP:
     set, those bounds are chance constraints ``P(lo ≤ x_i ≤ hi) ≥ chance_probability[i]``,
     tightened by ``γ q sqrt(Σ_ii)`` with ``γ = backoff_multiplier`` and the Gaussian
     quantile ``q`` of :meth:`quantile` (the stochastic MPC).
+
+    ``stage_steps`` (one int per stage, the first 1; default all 1) lets a stage span
+    ``m`` sampling intervals with its input held (module ``bayesmpc.control.coarse``
+    and :func:`~bayesmpc.coarse_grid`): the horizon then reaches ``Σ m_k`` intervals,
+    the stage's running cost is weighted by ``m`` and its model is the step applied
+    ``m`` times (the coarsened propagation and linearized model likewise).
 
     Units: ``Q``, ``Qt`` (diagonals, nx) weigh squared state errors and ``R``, ``Rc``
     (diagonals, nu) squared input errors and changes, so each is cost per unit squared;
@@ -115,9 +122,12 @@ class TrackingOCP:
     cost_trace: bool = False
     tightening: str = "zero-order"
     linearized: HybridModel | None = None
+    stage_steps: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         check_int("horizon", self.horizon, minimum=1)
+        steps = check_stage_steps(self.stage_steps, self.horizon)
+        object.__setattr__(self, "stage_steps", tuple(int(m) for m in steps))
         nx, nu = self.nx, self.nu
         for name, size in (
             ("Q", nx),
@@ -184,6 +194,33 @@ class TrackingOCP:
                 one, np.shape(two_sided) or np.shape(p)
             )
         return self.backoff_multiplier * np.where(two_sided, two, one)
+
+    @property
+    def steps(self) -> np.ndarray:
+        """Sampling intervals per stage (horizon,); 1 everywhere without coarse stages."""
+        return np.array(self.stage_steps, dtype=int)
+
+    @property
+    def node_offsets(self) -> np.ndarray:
+        """Sampling intervals from now to each node ``x_0 … x_N`` (N+1,)."""
+        return np.concatenate([[0], np.cumsum(self.steps)])
+
+    def stage_models(
+        self, m: int
+    ) -> tuple[ca.Function, CovariancePropagation | None, HybridModel | None]:
+        """``(step, propagation, linearized)`` of a stage spanning ``m`` intervals.
+
+        For ``m > 1`` the step is ``step`` applied ``m`` times and the propagation and
+        linearized model are coarsened (``bayesmpc.control.coarse.coarsened``, built once).
+        """
+        cache = self.__dict__.setdefault("_stage_models", {})
+        if m not in cache:
+            cache[m] = (
+                repeat_step(self.step, m),
+                coarsened(self.propagation, m) if self.propagation is not None else None,
+                coarsened(self.linearized, m) if self.linearized is not None else None,
+            )
+        return cache[m]
 
     @property
     def n_lin(self) -> int:
@@ -299,8 +336,8 @@ def transcribe(ocp: TrackingOCP) -> tuple[dict, Layout]:
     soft = list(ocp.soft_states)
     soft_scale = ca.DM(ocp.x_scale[soft]) if ns else None
     sig_scale = ca.DM(prop.vech_scale(ocp.x_scale)) if prop is not None else None
+    steps = ocp.steps
     if ocp.linearized is not None:
-        affine = ocp.linearized.affine_step()
         nd, nz = ocp.linearized.n_mismatch, ocp.linearized.n_features
         lin = P[offsets["lin"]]
 
@@ -324,13 +361,14 @@ def transcribe(ocp: TrackingOCP) -> tuple[dict, Layout]:
             sk = new_var(f"s_{k}", ns, idx_s)
             cost += ocp.soft_penalty * ca.sum1(sk) + ocp.soft_quadratic * ca.sumsqr(sk)
         ek = xk - xref
-        Wx = Qtd if terminal else Qd
+        m = 1 if terminal else int(steps[k])  # a stage of m intervals costs m of them
+        Wx = Qtd if terminal else m * Qd
         cost += ca.dot(Wx * ek, ek)
         if ocp.cost_trace and sigk is not None:
             cost += ca.dot(Wx, ca.diag(sym_from_vech(sigk, nx)))
         if not terminal:
             du, dr = uk - uref, uk - u_last
-            cost += ca.dot(Rd * du, du) + ca.dot(Rcd * dr, dr)
+            cost += m * ca.dot(Rd * du, du) + ca.dot(Rcd * dr, dr)
         if ns:  # soft (chance) constraints on this stage's mean state
             mean = ca.vertcat(*[xk[i] for i in soft])
             if prop is not None:
@@ -342,14 +380,15 @@ def transcribe(ocp: TrackingOCP) -> tuple[dict, Layout]:
         if terminal:
             break
         # dynamics (multiple shooting); next stage's state variables come next in w
-        if ocp.linearized is not None:
-            x_next = affine(xk, uk, pm(k), *_lin_params(k))
+        step_k, prop_k, lin_k = ocp.stage_models(m)
+        if lin_k is not None:
+            x_next = lin_k.affine_step()(xk, uk, pm(k), *_lin_params(k))
         else:
-            x_next = ocp.step(xk, uk, pm(k))
+            x_next = step_k(xk, uk, pm(k))
         xn = new_var(f"x_{k + 1}", nx, idx_x) * xs_
         defect = [(x_next - xn) / xs_]
         if prop is not None:
-            sig_next = prop.step(xk, uk, pm(k), sigk)
+            sig_next = prop_k.step(xk, uk, pm(k), sigk)
             sn = new_var(f"sigma_{k + 1}", nv, idx_sig) * sig_scale
             defect.append((sig_next - sn) / sig_scale)
             sigk = sn

@@ -52,6 +52,7 @@ def tracking_ocp(
     linearized: HybridModel | None = None,
     edge_allocation: str = "split",
     backoff_multiplier: float = 1.0,
+    stage_steps: tuple[int, ...] = (),
 ) -> TrackingOCP:
     """The case study's tracking OCP; ``band`` adds the soft biomass band constraint."""
     chance = np.array([probability]) if propagation is not None else np.zeros(0)
@@ -77,6 +78,7 @@ def tracking_ocp(
         cost_trace=cost_trace,
         tightening=tightening,
         linearized=linearized,
+        stage_steps=stage_steps,
     )
 
 

@@ -24,6 +24,7 @@ from bayesmpc.case_studies.wwtp.case_study import (
     tracking_ocp,
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, funnel_bounds
+from bayesmpc.control.coarse import coarse_grid
 from bayesmpc.control.feedback import linearize, lqr_gain
 from bayesmpc.control.hybrid import HybridModel, state_features
 from bayesmpc.control.mpc import MPC
@@ -117,7 +118,13 @@ class ClosedLoopSettings(Settings):
     """The closed-loop experiment of spec section 8."""
 
     days: float = setting(50.0, "length of the closed loop, d")
-    horizon: int = setting(32, "MPC horizon N, steps")
+    horizon: int = setting(32, "MPC horizon N, stages (of one sampling interval unless coarse)")
+    coarse_stages: int = setting(
+        0,
+        "how many of the last stages span coarse_factor sampling intervals each, input held "
+        "(bayesmpc.coarse_grid): the plan then sees (N - c + c * coarse_factor) dt ahead",
+    )
+    coarse_factor: int = setting(4, "sampling intervals per coarse stage")
     probability: float = setting(
         0.99,
         "chance-constraint probability of the biomass band; the single source of the "
@@ -184,6 +191,13 @@ class ClosedLoopSettings(Settings):
     def validate(self) -> None:
         check_positive("days", self.days)
         check_int("horizon", self.horizon, minimum=1)
+        check_int("coarse_stages", self.coarse_stages, minimum=0)
+        if self.coarse_stages >= self.horizon:
+            raise ValueError(
+                f"coarse_stages must be < horizon ({self.horizon}): the first stage is one "
+                f"sampling interval, got {self.coarse_stages}"
+            )
+        check_int("coarse_factor", self.coarse_factor, minimum=1)
         check_probability("probability", self.probability)
         if self.edge_allocation not in EDGE_ALLOCATIONS:
             raise ValueError(
@@ -217,6 +231,12 @@ class ClosedLoopSettings(Settings):
     def multiplier(self, name: str) -> float:
         """The back-off multiplier gamma of controller ``name``."""
         return float(dict(self.calibrated).get(name, self.backoff_multiplier))
+
+    @property
+    def stage_steps(self) -> tuple[int, ...]:
+        """Sampling intervals per MPC stage (``TrackingOCP.stage_steps``)."""
+        fine = self.horizon - self.coarse_stages
+        return coarse_grid(fine, self.coarse_stages, self.coarse_factor)
 
     @property
     def target_rate(self) -> float:
@@ -318,6 +338,7 @@ def build_controller(
         linearized=linearized,
         edge_allocation=cl.edge_allocation,
         backoff_multiplier=cl.multiplier(name),
+        stage_steps=cl.stage_steps,
     )
     return MPC(
         ocp,

@@ -1,0 +1,129 @@
+"""Coarse stages: one OCP stage spanning ``m`` sampling intervals, its input held.
+
+A horizon that must see far ahead (a slow plant, a disturbance that builds up over days)
+costs decision variables, learned-model evaluations and solver time in proportion to its
+stage count. With *stage multiplicities* ``m_k`` the stages near the present stay one
+sampling interval long, where the applied input and the chance constraints are decided,
+and later stages cover ``m_k`` intervals each: the prediction reaches
+``dt · Σ m_k`` for ``N`` stages.
+
+A coarse stage of a hybrid model ``x⁺ = f(x, u, p) + B (d(z) + w)`` is
+
+    x_{k+1} = f^m(x_k, u_k, p_k) + B (m d(z_k) + w_1 + … + w_m),
+
+``f^m`` the nominal step applied ``m`` times with ``u_k`` and ``p_k`` held. The learned
+mismatch is taken at the stage's node for all ``m`` intervals, so its error is counted
+``m`` times, fully correlated (variance ``m² Σ_d``), and the independent process noise
+adds up (``m Σ_w``). That is exact for a constant mismatch and is first-order
+accurate in how far the state moves within the stage; it is meant for the far part of
+the horizon, whose only job is to keep the near plan from running into what lies
+beyond a short horizon.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TypeVar
+
+import casadi as ca
+import numpy as np
+
+from bayesmpc.validation import check_int
+
+M = TypeVar("M")
+
+
+def coarse_grid(fine: int, coarse: int = 0, factor: int = 1) -> tuple[int, ...]:
+    """Stage multiplicities: ``fine`` stages of one interval, then ``coarse`` of ``factor``.
+
+    Example
+    -------
+    >>> from bayesmpc import coarse_grid
+    >>> coarse_grid(3, coarse=2, factor=4)
+    (1, 1, 1, 4, 4)
+    """
+    check_int("fine", fine, minimum=1)
+    check_int("coarse", coarse, minimum=0)
+    check_int("factor", factor, minimum=1)
+    return (1,) * fine + (factor,) * coarse
+
+
+def check_stage_steps(stage_steps: tuple[int, ...] | list[int], horizon: int) -> np.ndarray:
+    """Validated multiplicities (horizon,) of ints ≥ 1, the first 1; ``()`` means all 1."""
+    if len(stage_steps) == 0:
+        return np.ones(horizon, dtype=int)
+    steps = np.asarray(stage_steps)
+    if steps.shape != (horizon,) or not np.issubdtype(steps.dtype, np.integer):
+        raise ValueError(
+            f"stage_steps must be {horizon} integers (one per stage), got {list(stage_steps)}"
+        )
+    if np.any(steps < 1):
+        raise ValueError(f"stage_steps entries must be >= 1, got {list(stage_steps)}")
+    if steps[0] != 1:
+        raise ValueError(
+            "stage_steps[0] must be 1: the first stage's input is the one applied for one "
+            f"sampling interval, got {int(steps[0])}"
+        )
+    return steps.astype(int)
+
+
+def segments(steps: np.ndarray) -> list[tuple[int, int, int]]:
+    """Runs ``(m, start, stop)`` of equal multiplicity in ``steps``, in order."""
+    out: list[tuple[int, int, int]] = []
+    start = 0
+    for k in range(1, len(steps) + 1):
+        if k == len(steps) or steps[k] != steps[start]:
+            out.append((int(steps[start]), start, k))
+            start = k
+    return out
+
+
+def repeat_step(step: ca.Function, m: int) -> ca.Function:
+    """``(x, u, p) -> step^m(x, u, p)``: ``step`` applied ``m`` times, ``u`` and ``p`` held.
+
+    Example
+    -------
+    >>> import casadi as ca
+    >>> from bayesmpc import repeat_step
+    >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p")
+    >>> step = ca.Function("f", [x, u, p], [0.5 * x + u])
+    >>> float(repeat_step(step, 2)(4.0, 1.0, 0.0))  # 0.5 (0.5·4 + 1) + 1
+    2.5
+    """
+    check_int("m", m, minimum=1)
+    if m == 1:
+        return step
+    sizes = [step.sparsity_in(i).shape for i in range(3)]
+    x, u, p = (ca.SX.sym(n, *s) for n, s in zip(("x", "u", "p"), sizes, strict=True))
+    xk = x
+    for _ in range(m):
+        xk = step(xk, u, p)
+    return ca.Function(f"{step.name()}_x{m}", [x, u, p], [xk], ["x", "u", "p"], ["x_next"])
+
+
+def scaled_mismatch(mismatch: ca.Function, m: int) -> ca.Function:
+    """``z -> (m μ_d(z), m² σ_d²(z))``: a learned mismatch counted ``m`` times, correlated."""
+    z = ca.SX.sym("z", mismatch.size1_in(0))
+    mean, var = mismatch(z)
+    return ca.Function(
+        f"{mismatch.name()}_x{m}", [z], [m * mean, m**2 * var], ["z"], ["mean", "var"]
+    )
+
+
+def coarsened(model: M, m: int) -> M:
+    """A hybrid model or its propagation over one coarse stage of ``m`` intervals.
+
+    ``model`` is a :class:`~bayesmpc.HybridModel` or a
+    :class:`~bayesmpc.control.propagation.CovariancePropagation` (both hold ``nominal``,
+    ``mismatch`` and ``sigma_w``); the copy has ``f^m``, ``m μ_d`` with variance
+    ``m² σ_d²`` and ``m σ_w`` (see the module docstring). ``m = 1`` returns ``model``.
+    """
+    check_int("m", m, minimum=1)
+    if m == 1:
+        return model
+    return dataclasses.replace(
+        model,  # type: ignore[type-var]
+        nominal=repeat_step(model.nominal, m),  # type: ignore[attr-defined]
+        mismatch=scaled_mismatch(model.mismatch, m),  # type: ignore[attr-defined]
+        sigma_w=m * np.asarray(model.sigma_w, dtype=float),  # type: ignore[attr-defined]
+    )

@@ -1,0 +1,156 @@
+"""Coarse stages: one stage spanning m sampling intervals, its input held."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from bayesmpc import MPC, HybridModel, TrackingOCP, coarse_grid, repeat_step, state_features
+from bayesmpc.control.coarse import check_stage_steps, coarsened, segments
+from bayesmpc.disturbances.base import DisturbanceModel, Forecast
+
+WEIGHTS = dict(
+    Q=[1.0], Qt=[1.0], R=[0.01], Rc=[0.0], x_lb=[-50.0], x_ub=[50.0], u_lb=[-1.0], u_ub=[1.0],
+    x_scale=[1.0], u_scale=[1.0],
+)  # fmt: skip
+
+
+def _linear(a: float = 0.8, b: float = 0.5) -> ca.Function:
+    x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p")
+    return ca.Function("lin", [x, u, p], [a * x + b * u + p], ["x", "u", "p"], ["x_next"])
+
+
+def test_coarse_grid_and_segments() -> None:
+    steps = np.array(coarse_grid(3, coarse=2, factor=4))
+    assert steps.tolist() == [1, 1, 1, 4, 4]
+    assert segments(steps) == [(1, 0, 3), (4, 3, 5)]
+    assert segments(np.ones(4, dtype=int)) == [(1, 0, 4)]
+
+
+@pytest.mark.parametrize(
+    ("steps", "message"),
+    [
+        ((1, 1), "3 integers"),
+        ((1.0, 2.0, 2.0), "3 integers"),
+        ((1, 0, 2), ">= 1"),
+        ((2, 1, 1), r"stage_steps\[0\] must be 1"),
+    ],
+)
+def test_stage_steps_errors(steps: tuple, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        check_stage_steps(steps, 3)
+    with pytest.raises(ValueError, match=message):
+        TrackingOCP(step=_linear(), horizon=3, stage_steps=steps, **WEIGHTS)
+
+
+def test_coarse_grid_errors() -> None:
+    with pytest.raises(ValueError, match="fine"):
+        coarse_grid(0)
+    with pytest.raises(ValueError, match="factor"):
+        coarse_grid(2, 1, 0)
+
+
+def test_repeat_step_is_the_closed_form_power() -> None:
+    """x⁺ = a x + b u + p applied m times: a^m x + (b u + p) Σ_{i<m} a^i."""
+    a, b, m = 0.8, 0.5, 5
+    F = repeat_step(_linear(a, b), m)
+    x0, u, p = 2.0, 0.3, 0.1
+    expected = a**m * x0 + (b * u + p) * sum(a**i for i in range(m))
+    assert float(F(x0, u, p)) == pytest.approx(expected, rel=1e-12)
+    assert repeat_step(F, 1) is F
+
+
+def test_coarsened_propagation_is_exact_for_an_integrator() -> None:
+    """x⁺ = x + u + w: m intervals add m σ_w² of variance and nothing else."""
+    model = HybridModel.known(_linear(1.0, 1.0), B=np.eye(1), sigma_w=np.array([0.04]))
+    prop = coarsened(model.propagation(), 4)
+    assert float(prop.function()(0.0, 0.0, 0.0, 0.1)) == pytest.approx(0.1 + 4 * 0.04)
+    coarse_model = coarsened(model, 4)
+    assert float(coarse_model.mean_step()(1.0, 0.5, 0.0)) == pytest.approx(3.0)
+    assert coarsened(model, 1) is model
+
+
+def test_coarsened_learned_mismatch_counts_m_times_correlated() -> None:
+    z = ca.SX.sym("z")
+    learned = ca.Function("d", [z], [0.1 * z, 0.02 + 0 * z], ["x"], ["mean", "var"])
+    model = HybridModel(
+        _linear(1.0, 0.0), learned, np.eye(1), np.array([0.01]), state_features(1, 1)
+    )
+    mean, var = coarsened(model, 3).mismatch(2.0)
+    assert float(mean) == pytest.approx(3 * 0.2)
+    assert float(var) == pytest.approx(9 * 0.02)
+    # Σ⁺ = A² Σ + (m² σ_d² + m σ_w²) with A = 1 + 3 · 0.1
+    sigma = float(coarsened(model.propagation(), 3).function()(2.0, 0.0, 0.0, 0.5))
+    assert sigma == pytest.approx(1.3**2 * 0.5 + 9 * 0.02 + 3 * 0.01)
+
+
+class _Recorder(DisturbanceModel):
+    """A constant forecast that records the times it was asked for."""
+
+    def __init__(self) -> None:
+        self.times: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.times.clear()
+
+    def observe(self, t: float, p: np.ndarray) -> None:
+        pass
+
+    def forecast(self, times: np.ndarray) -> Forecast:
+        self.times.append(np.asarray(times))
+        return Forecast(mean=np.zeros((len(times), 1)), cov=np.zeros((len(times), len(times))))
+
+
+def test_stage_times_follow_the_multiplicities() -> None:
+    """Forecast at the stage starts and bounds at the nodes, both dt · Σ m."""
+    steps = coarse_grid(2, coarse=2, factor=3)
+    seen: list[np.ndarray] = []
+
+    def band(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        seen.append(np.asarray(t))
+        return np.full((len(t), 1), -10.0), np.full((len(t), 1), 10.0)
+
+    recorder = _Recorder()
+    ocp = TrackingOCP(step=_linear(), horizon=4, stage_steps=steps, soft_states=(0,), **WEIGHTS)
+    mpc = MPC(ocp, dt=0.5, x_ref=[0.0], u_ref=[0.0], soft_bounds=band, disturbance=recorder)
+    mpc.make_step(np.array([1.0]), np.array([0.0]), t=2.0)
+    assert recorder.times[-1].tolist() == [2.0, 2.5, 3.0, 4.5]
+    assert seen[-1].tolist() == [2.0, 2.5, 3.0, 4.5, 6.0]
+    assert ocp.node_offsets.tolist() == [0, 1, 2, 5, 8]
+
+
+def _band_ahead(start: float) -> MPC:
+    """Lower bound x ≥ 5 from time ``start`` on, reference 0: the MPC must climb early."""
+
+    def band(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.where(np.asarray(t) >= start, 5.0, -np.inf)
+        return lo[:, None], np.full((len(t), 1), np.inf)
+
+    return band
+
+
+@pytest.mark.parametrize("solver", ["ipopt", "rti"])
+def test_coarse_stages_see_a_constraint_beyond_the_fine_horizon(solver: str) -> None:
+    """A band 12 intervals ahead: 6 fine stages miss it, 6 fine + 3 × 4 coarse ones act now.
+
+    With the slow x⁺ = 0.95 x + 0.1 u (|u| ≤ 1), reaching 5 takes most of the inputs'
+    authority for about 10 intervals, so only a horizon that sees the band starts
+    pushing at once; its first input is the same as that of a fine horizon of 18 stages.
+    """
+    step = _linear(0.95, 0.1)
+    kw = dict(**WEIGHTS, soft_states=(0,), soft_penalty=1e3)
+    band = _band_ahead(12.0)
+    first = {}
+    for name, N, steps in (
+        ("short", 6, ()),
+        ("coarse", 9, coarse_grid(6, coarse=3, factor=4)),
+        ("long", 18, ()),
+    ):
+        ocp = TrackingOCP(step=step, horizon=N, stage_steps=steps, **kw)
+        mpc = MPC(ocp, dt=1.0, x_ref=[0.0], u_ref=[0.0], soft_bounds=band, solver=solver)
+        first[name] = float(mpc.make_step(np.array([0.0]), np.array([0.0]))[0])
+        assert mpc.stats.success
+    assert first["short"] == pytest.approx(0.0, abs=1e-6)
+    assert first["long"] == pytest.approx(1.0, abs=1e-3)
+    assert first["coarse"] == pytest.approx(first["long"], abs=1e-3)
