@@ -154,3 +154,14 @@ def test_coarse_stages_see_a_constraint_beyond_the_fine_horizon(solver: str) -> 
     assert first["short"] == pytest.approx(0.0, abs=1e-6)
     assert first["long"] == pytest.approx(1.0, abs=1e-3)
     assert first["coarse"] == pytest.approx(first["long"], abs=1e-3)
+
+
+def test_first_guess_is_the_models_rollout_over_the_stages() -> None:
+    """Without a plan, the initial guess holds u_prev and rolls the (coarse) model out."""
+    ocp = TrackingOCP(step=_linear(0.5, 1.0), horizon=3, stage_steps=(1, 2, 2), **WEIGHTS)
+    mpc = MPC(ocp, dt=1.0, x_ref=[0.0], u_ref=[0.0], u_init=[0.5])
+    mpc._first_x = np.array([4.0])
+    w0 = mpc._initial_guess(np.zeros((3, 1)))
+    # x⁺ = 0.5 x + 0.5: 4 → 2.5 → (1.75 → 1.375) → (1.1875 → 1.09375)
+    assert w0[mpc.layout.x.ravel()].tolist() == pytest.approx([4.0, 2.5, 1.375, 1.09375])
+    assert w0[mpc.layout.u.ravel()].tolist() == pytest.approx([0.5] * 3)

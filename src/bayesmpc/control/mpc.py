@@ -242,7 +242,7 @@ class MPC:
         if lay.sigma.size:
             lbx[lay.sigma[0]] = ubx[lay.sigma[0]] = params[lay.p_sigma0] / self._sigma_scale()
         self._first_x = x
-        w0 = self._initial_guess()
+        w0 = self._initial_guess(stage_p)
         w0[lay.x[0]] = x / ocp.x_scale
         lam_x0 = self._shift(self._lam_x0) if self._lam_x0 is not None else None
         lam_g0 = self._shift_g(self._lam_g0) if self._lam_g0 is not None else None
@@ -466,12 +466,22 @@ class MPC:
         lay = self.layout
         return self._shift_by(lam_g, (lay.g_dyn, lay.g_soft_lo, lay.g_soft_hi))
 
-    def _initial_guess(self) -> np.ndarray:
+    def _initial_guess(self, stage_p: np.ndarray) -> np.ndarray:
+        """The shifted last plan; without one, the model's rollout with ``u_prev`` held.
+
+        The rollout is clipped to the state bounds; where it is not finite the state
+        is held at the measured one.
+        """
         lay, ocp = self.layout, self.ocp
         if self._w0 is not None:
             return self._shift(self._w0)
         w0 = np.zeros(lay.n_w)
         x = self._first_x
-        w0[lay.x.ravel()] = np.tile(x / ocp.x_scale, ocp.horizon + 1)
-        w0[lay.u.ravel()] = np.tile(self.u_prev / ocp.u_scale, ocp.horizon)
+        u = np.clip(self.u_prev, ocp.u_lb, ocp.u_ub)
+        states = [x]
+        for k, m in enumerate(ocp.steps):
+            nxt = np.asarray(ocp.stage_models(int(m))[0](states[-1], u, stage_p[k])).ravel()
+            states.append(np.clip(nxt, ocp.x_lb, ocp.x_ub) if np.all(np.isfinite(nxt)) else x)
+        w0[lay.x.ravel()] = (np.array(states) / ocp.x_scale).ravel()
+        w0[lay.u.ravel()] = np.tile(u / ocp.u_scale, ocp.horizon)
         return w0
