@@ -59,3 +59,12 @@ for f in "$RUN"/exact-penalty/ablation/*.json; do
   python benchmarks/export_campaign.py --run "$RUN" --name "exact-penalty/ablation/$name" --out "docs/campaign/data/exact-penalty-ablation-$name"
 done
 python benchmarks/receding_oracle.py --seed 2 --horizons 16,32,48,64 --max-runs 17
+
+# 8. the 8-day horizon at 40 stages (coarse stages, step 7's coarse-8d) for both learned
+#    stochastic MPCs, at gamma = 1, 1.5, 2 and with caution: does more back-off help?
+for cfg in docs/campaign/exact-penalty/coarse/*.toml; do
+  name=$(basename "$cfg" .toml)
+  bayesmpc campaign --run "$RUN" --runs 50 --seed 3 --quiet --no-calibration --name "exact-penalty/coarse/$name" \
+    --controllers smpc-gp,smpc-bnn --config "$cfg"
+  python benchmarks/export_campaign.py --run "$RUN" --name "exact-penalty/coarse/$name" --out "docs/campaign/data/exact-penalty-coarse-$name"
+done
