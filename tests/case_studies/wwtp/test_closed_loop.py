@@ -63,11 +63,21 @@ def test_unknown_controller():
         ("passes", 0),
         ("probability", 1.0),
         ("horizon", 0),
+        ("coarse_stages", -1),
+        ("coarse_stages", 32),
+        ("coarse_factor", 0),
     ],
 )
 def test_bad_closed_loop_settings(field, value):
     with pytest.raises(ValueError, match=field):
         ClosedLoopSettings(**{field: value})
+
+
+def test_coarse_stages_make_the_stage_grid():
+    """horizon counts stages: 40 with the last 8 coarse see 32 + 8 x 4 intervals."""
+    cl = ClosedLoopSettings(horizon=40, coarse_stages=8, coarse_factor=4)
+    assert cl.stage_steps == (1,) * 32 + (4,) * 8
+    assert ClosedLoopSettings().stage_steps == (1,) * 32
 
 
 def test_band_violation_distance():
@@ -108,3 +118,17 @@ def test_bad_forecast_model():
 
     with pytest.raises(ValueError, match="model must be one of"):
         InfluentForecastSettings(model="arima")
+
+
+@pytest.mark.parametrize("name", ["smpc-gp", "smpc-bnn"])
+def test_coarse_stages_run_a_real_episode(trained_run, name):
+    """The learned stochastic MPCs with coarse stages (JIT on, the default RTI) keep solving."""
+    from bayesmpc.case_studies.wwtp.closed_loop import build_controller, load_models, run_episode
+
+    wwtp = WWTPSettings(funnel=FunnelSettings(start_time=0.5))
+    cl = ClosedLoopSettings(days=1.0, horizon=8, coarse_stages=3, coarse_factor=4)
+    ctrl = build_controller(name, load_models(trained_run), wwtp, cl)
+    assert ctrl.ocp.node_offsets[-1] == 5 + 3 * 4
+    _, summary = run_episode(ctrl, name, wwtp, cl, seed=5, run=1)
+    assert summary["failures"] <= summary["n_steps"] // 4
+    assert ctrl.stats.predicted_x.shape == (9, 2)
