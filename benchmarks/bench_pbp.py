@@ -123,12 +123,20 @@ def gaussian_loglik(y: np.ndarray, mean: np.ndarray, var: np.ndarray) -> float:
 
 
 def run_split(
-    X: np.ndarray, y: np.ndarray, train: np.ndarray, test: np.ndarray, epochs: int, seed: int
+    X: np.ndarray,
+    y: np.ndarray,
+    train: np.ndarray,
+    test: np.ndarray,
+    epochs: int,
+    seed: int,
+    jit: bool = False,
 ) -> dict[str, float]:
-    """Fit on one split and score the test part in original units."""
+    """Fit on one split (PBP's update compiled to C if ``jit``) and score the test part."""
     Xtr = X[train]
     keep = Xtr.std(axis=0) > 0  # a constant training column carries no information
-    model = PBPNetwork(hidden=(50,), n_epochs=epochs, seed=seed).fit(Xtr[:, keep], y[train])
+    model = PBPNetwork(hidden=(50,), n_epochs=epochs, seed=seed, jit=jit).fit(
+        Xtr[:, keep], y[train]
+    )
     mean, var = model.predict(X[test][:, keep], include_noise=True)
     return {
         "rmse": float(np.sqrt(np.mean((mean - y[test]) ** 2))),
@@ -144,17 +152,19 @@ def _mean_se(values: list[float]) -> tuple[float, float]:
     return float(a.mean()), se
 
 
-def run_dataset(folder: Path, epochs: int, max_splits: int | None) -> dict[str, Any]:
+def run_dataset(
+    folder: Path, epochs: int, max_splits: int | None, jit: bool = False
+) -> dict[str, Any]:
     """All (or the first ``max_splits``) splits of one data set, aggregated."""
     X, y, n_splits = load_uci(folder)
     if max_splits is not None:
         n_splits = min(n_splits, max_splits)
-    pbp.kernels(int(X.shape[1]), (50,))  # build (and compile, with JIT) outside the timing
+    pbp.kernels(int(X.shape[1]), (50,), jit)  # build (and compile, with JIT) outside the timing
     rows = []
     for i in tqdm(range(n_splits), desc=folder.name, unit="split", file=sys.stdout):
         train = _read_int_list(folder / f"index_train_{i}.txt")
         test = _read_int_list(folder / f"index_test_{i}.txt")
-        rows.append(run_split(X, y, train, test, epochs, seed=i))
+        rows.append(run_split(X, y, train, test, epochs, seed=i, jit=jit))
     rmse, rmse_se = _mean_se([r["rmse"] for r in rows])
     ll, ll_se = _mean_se([r["loglik"] for r in rows])
     return {
@@ -251,13 +261,14 @@ def main(argv: list[str] | None = None) -> int:
     json_path = args.out_dir / f"{stem}.json"
     md_path = args.out_dir / f"{stem}.md"
     results: dict[str, dict[str, Any]] = read_json(json_path) if json_path.is_file() else {}
-    pbp.set_jit(not args.no_jit)
     for name in args.datasets:
         if name in results and not args.force:
             print(f"{name}: already in {json_path}, skipped (use --force)", flush=True)
             continue
         t0 = time.perf_counter()
-        results[name] = run_dataset(args.data_dir / name, args.epochs, args.splits)
+        results[name] = run_dataset(
+            args.data_dir / name, args.epochs, args.splits, jit=not args.no_jit
+        )
         r = results[name]
         print(
             f"{name}: RMSE {_fmt(r['rmse'], r['rmse_se'], 4)}, "

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import casadi as ca
 import numpy as np
 import pytest
 from scipy.stats import norm
 
+from bayesmpc.errors import ArtifactError
 from bayesmpc.learning.pbp import Layout, PBPNetwork, forward_np, kernels
 from bayesmpc.learning.registry import regressor_class
 from tests.learning.contract import RegressorContract, toy_data
@@ -234,15 +237,53 @@ def test_settings_are_keyword_only():
 
 
 @pytest.mark.slow
-def test_jit_gives_identical_model():
-    from bayesmpc.learning import pbp
-
+def test_jit_gives_identical_model_and_is_recorded_in_the_model_file(tmp_path):
     X, y = _sine(60, seed=2)
     plain = PBPNetwork(hidden=(4,), n_epochs=3, seed=0).fit(X, y)
-    pbp.set_jit(True)
-    try:
-        jitted = PBPNetwork(hidden=(4,), n_epochs=3, seed=0).fit(X, y)
-    finally:
-        pbp.set_jit(False)
+    jitted = PBPNetwork(hidden=(4,), n_epochs=3, seed=0, jit=True).fit(X, y)
     assert np.array_equal(plain.weight_means, jitted.weight_means)
     assert np.array_equal(plain.weight_variances, jitted.weight_variances)
+    jitted.save(tmp_path / "bnn")
+    assert PBPNetwork.load(tmp_path / "bnn").jit is True
+    plain.save(tmp_path / "plain")
+    assert PBPNetwork.load(tmp_path / "plain").jit is False
+
+
+def _edit_header(path, edit):
+    header = json.loads(path.read_text())
+    edit(header["meta"])
+    path.write_text(json.dumps(header))
+
+
+def test_model_file_without_state_version_loads_with_jit_off(sine_model, tmp_path):
+    """A file of state version 1 (before ``jit`` was a setting) still loads."""
+    sine_model.save(tmp_path / "bnn")
+
+    def to_version_1(meta):
+        del meta["state_version"]
+        del meta["settings"]["jit"]
+
+    _edit_header(tmp_path / "bnn.json", to_version_1)
+    old = PBPNetwork.load(tmp_path / "bnn")
+    assert old.jit is False
+    assert old.summary() == sine_model.summary()
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda meta: meta.update(state_version=7), "state_version 7"),
+        (lambda meta: meta["settings"].pop("jit"), "jit"),
+        (lambda meta: meta["settings"].update(jit="yes"), "jit must be True or False"),
+    ],
+)
+def test_bad_jit_record_is_an_artifact_error(sine_model, tmp_path, edit, match):
+    sine_model.save(tmp_path / "bnn")
+    _edit_header(tmp_path / "bnn.json", edit)
+    with pytest.raises(ArtifactError, match=match):
+        PBPNetwork.load(tmp_path / "bnn")
+
+
+def test_jit_must_be_a_bool():
+    with pytest.raises(TypeError, match="jit must be True or False"):
+        PBPNetwork(jit=1)

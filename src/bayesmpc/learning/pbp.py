@@ -46,7 +46,7 @@ variance or NaN/inf; a Gamma update is rejected if its shape is not > 1 (noise) 
 
 The per-example ADF update is a single CasADi function (log Z, its gradient and the
 update built in SX once per architecture); ``Function.fold`` runs a block of examples
-in one call, and :func:`set_jit` optionally compiles it to C.
+in one call, and ``jit=True`` compiles it to C (recorded in the model file).
 
 Predictions use the same moment propagation; the latent variance is ``vL`` and the
 noise variance is ``E_q[1/gamma] = b_g / (a_g - 1)`` (the variance used in ``Z``),
@@ -76,18 +76,11 @@ BLOCK = 256
 #: Smallest cavity precision, relative to the posterior precision, of a prior EP update.
 MIN_CAVITY_PRECISION = 1e-8
 
-_JIT: dict[str, Any] = {"enabled": False, "flags": ("-O1",)}
+#: Compiler flags of the JIT-compiled ADF update (``PBPNetwork(jit=True)``).
+JIT_FLAGS = ("-O1",)
 
-
-def set_jit(enabled: bool, flags: tuple[str, ...] = ("-O1",)) -> None:
-    """Compile the per-example ADF update to C with the system compiler (CasADi JIT).
-
-    Off by default. Compilation takes seconds to tens of seconds per architecture
-    (cached per process), after which an update runs about 5x faster than in
-    CasADi's virtual machine with identical results; worth it for long runs only.
-    """
-    _JIT["enabled"] = bool(enabled)
-    _JIT["flags"] = tuple(flags)
+#: Version of the PBP model state; 1 (no ``state_version``) predates the ``jit`` setting.
+STATE_VERSION = 2
 
 
 # -- architecture ------------------------------------------------------------------------
@@ -315,15 +308,25 @@ def _build_prior_step() -> ca.Function:
     )
 
 
-def kernels(n_inputs: int, hidden: tuple[int, ...]) -> Kernels:
-    """The (cached) CasADi kernels for a network with ``n_inputs`` and ``hidden``."""
-    return _kernels(n_inputs, tuple(hidden), _JIT["enabled"], _JIT["flags"])
+def kernels(n_inputs: int, hidden: tuple[int, ...], jit: bool = False) -> Kernels:
+    """The (cached) CasADi kernels for a network with ``n_inputs`` and ``hidden``.
+
+    ``jit=True`` compiles the ADF update to C with the system compiler (flags
+    :data:`JIT_FLAGS`): seconds to tens of seconds per architecture (once per process),
+    after which an update runs about 5x faster than in CasADi's virtual machine, with
+    identical results.
+    """
+    return _kernels(n_inputs, tuple(hidden), bool(jit))
 
 
 @cache
-def _kernels(n_inputs: int, hidden: tuple[int, ...], jit: bool, flags: tuple[str, ...]) -> Kernels:
+def _kernels(n_inputs: int, hidden: tuple[int, ...], jit: bool) -> Kernels:
     options = (
-        {"jit": True, "compiler": "shell", "jit_options": {"flags": list(flags), "verbose": False}}
+        {
+            "jit": True,
+            "compiler": "shell",
+            "jit_options": {"flags": list(JIT_FLAGS), "verbose": False},
+        }
         if jit
         else {}
     )
@@ -357,7 +360,8 @@ class PBPNetwork(Regressor):
     over the data, each followed by an EP sweep over the prior factors), Gamma
     shape/rate of the weight prior precision (``prior_weight_*``) and of the noise
     precision (``prior_noise_*``, standardized units), ``seed`` (initial means and the
-    order of the examples). Features and targets are standardized internally; inputs
+    order of the examples), ``jit`` (compile the training update to C: faster for long
+    runs, identical results; recorded in the model file). Features and targets are standardized internally; inputs
     and targets are in original units, and :meth:`predict` returns the mean in target
     units and the variance in target units squared.
 
@@ -386,8 +390,12 @@ class PBPNetwork(Regressor):
         prior_noise_shape: float = 6.0,
         prior_noise_rate: float = 6.0,
         seed: int = 0,
+        jit: bool = False,
     ) -> None:
         super().__init__()
+        if not isinstance(jit, bool | np.bool_):
+            raise TypeError(f"jit must be True or False, got {jit!r}")
+        self.jit = bool(jit)
         self.hidden = _check_hidden(hidden)
         self.n_epochs = check_int("n_epochs", n_epochs, minimum=1)
         self.prior_weight_shape = _check_shape("prior_weight_shape", prior_weight_shape)
@@ -417,6 +425,7 @@ class PBPNetwork(Regressor):
             "prior_noise_shape": self.prior_noise_shape,
             "prior_noise_rate": self.prior_noise_rate,
             "seed": self.seed,
+            "jit": self.jit,
         }
 
     @property
@@ -463,7 +472,7 @@ class PBPNetwork(Regressor):
         self._x_scaler = Standardizer.fit(X, "X")
         self._y_scaler = Standardizer.fit(y[:, None], "y")
         data = np.vstack([self._x_scaler.transform(X).T, self._y_scaler.transform(y[:, None]).T])
-        k = kernels(X.shape[1], self.hidden)
+        k = kernels(X.shape[1], self.hidden, self.jit)
         rng = np.random.default_rng(self.seed)
         self._initial_posterior(k.layout, rng)
         for _ in range(self.n_epochs):
@@ -571,6 +580,7 @@ class PBPNetwork(Regressor):
     def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         assert self._x_scaler is not None and self._y_scaler is not None
         meta = {
+            "state_version": STATE_VERSION,
             "settings": self._settings(),
             "noise_gamma": list(self._noise_gamma),
             "weight_prior_gamma": list(self._weight_gamma),
@@ -589,6 +599,9 @@ class PBPNetwork(Regressor):
 
     @classmethod
     def _from_state(cls, meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> Self:
+        version = meta.get("state_version", 1)
+        if version not in (1, STATE_VERSION):
+            raise ValueError(f"state_version {version!r}, expected 1 or {STATE_VERSION}")
         s = meta["settings"]
         obj = cls(
             hidden=tuple(int(h) for h in s["hidden"]),
@@ -598,6 +611,7 @@ class PBPNetwork(Regressor):
             prior_noise_shape=float(s["prior_noise_shape"]),
             prior_noise_rate=float(s["prior_noise_rate"]),
             seed=int(s["seed"]),
+            jit=False if version == 1 else s["jit"],  # version 1 had no jit setting
         )
         obj._x_scaler = Standardizer.from_arrays(arrays, "x")
         obj._y_scaler = Standardizer.from_arrays(arrays, "y")
