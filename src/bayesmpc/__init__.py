@@ -30,6 +30,9 @@ _EXPORTS: dict[str, str] = {
     "SparseGP": "bayesmpc.learning.sparse_gp",
     "PBPNetwork": "bayesmpc.learning.pbp",
     "IndependentOutputs": "bayesmpc.learning.multi_output",
+    "GPSettings": "bayesmpc.learning.settings",
+    "SparseGPSettings": "bayesmpc.learning.settings",
+    "PBPSettings": "bayesmpc.learning.settings",
     # disturbance models
     "DisturbanceModel": "bayesmpc.disturbances.base",
     "Forecast": "bayesmpc.disturbances.base",

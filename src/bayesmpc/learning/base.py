@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import abc
 import os
-from typing import Any, ClassVar, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Self
 
 import casadi as ca
 import numpy as np
 
 from bayesmpc.validation import as_finite_array
+
+if TYPE_CHECKING:
+    from bayesmpc.learning.settings import ModelSettings
 
 
 class NotFittedError(RuntimeError):
@@ -49,6 +52,24 @@ class Regressor(abc.ABC):
         self._casadi_cache: dict[bool, ca.Function] = {}
 
     # -- public API -------------------------------------------------------------------
+    @classmethod
+    def from_settings(cls, settings: ModelSettings, output: int = 0, seed: int = 0) -> Self:
+        """An unfitted regressor of output ``output`` (0-based) from its kind's settings object.
+
+        ``settings`` must be the settings class of this kind
+        (:func:`~bayesmpc.learning.registry.settings_class`), e.g. ``GPSettings`` for
+        :class:`~bayesmpc.learning.gp.ExactGP`; ``TypeError`` otherwise.
+        """
+        from bayesmpc.learning.registry import settings_class
+
+        expected = settings_class(cls.kind)
+        if not isinstance(settings, expected):
+            raise TypeError(
+                f"settings must be a {expected.__name__} for a {cls.__name__}, "
+                f"got {type(settings).__name__}"
+            )
+        return cls(**settings.for_output(output), seed=seed)
+
     @property
     def is_fitted(self) -> bool:
         """Whether :meth:`fit` has been called."""

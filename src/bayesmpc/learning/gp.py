@@ -28,7 +28,13 @@ from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.kernels import se_ard, se_ard_sx, se_ard_with_log_grads
 from bayesmpc.learning.scaling import Standardizer
 from bayesmpc.learning.subset import distance_subset
-from bayesmpc.validation import as_finite_array, check_int, check_positive
+from bayesmpc.validation import (
+    as_finite_array,
+    check_bool,
+    check_bounds,
+    check_int,
+    check_positive,
+)
 
 _LOG_2PI = math.log(2.0 * math.pi)
 #: Relative floor of the latent variance (times the signal variance).
@@ -109,22 +115,6 @@ def exact_log_marginal_likelihood(
 
 
 # -- settings shared by the exact and the sparse GP ------------------------------------
-def _check_bounds(name: str, value: Any) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a pair (low, high), got {value!r}") from exc
-    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
-        raise ValueError(f"{name} must satisfy 0 < low < high (finite), got ({lo}, {hi})")
-    return lo, hi
-
-
-def _check_bool(name: str, value: Any) -> bool:
-    if not isinstance(value, bool | np.bool_):
-        raise TypeError(f"{name} must be True or False, got {value!r}")
-    return bool(value)
-
-
 def _log_uniform(
     rng: np.random.Generator, bounds: tuple[float, float], box: tuple[float, float], size: int
 ) -> np.ndarray:
@@ -188,13 +178,11 @@ class _GPBase(Regressor):
         )
         self.n_restarts = check_int("n_restarts", n_restarts, minimum=0)
         self.seed = check_int("seed", seed, minimum=0)
-        self.optimize = _check_bool("optimize", optimize)
+        self.optimize = check_bool("optimize", optimize)
         self.max_iter = check_int("max_iter", max_iter, minimum=1)
-        self.lengthscale_bounds = _check_bounds("lengthscale_bounds", lengthscale_bounds)
-        self.signal_variance_bounds = _check_bounds(
-            "signal_variance_bounds", signal_variance_bounds
-        )
-        self.noise_variance_bounds = _check_bounds("noise_variance_bounds", noise_variance_bounds)
+        self.lengthscale_bounds = check_bounds("lengthscale_bounds", lengthscale_bounds)
+        self.signal_variance_bounds = check_bounds("signal_variance_bounds", signal_variance_bounds)
+        self.noise_variance_bounds = check_bounds("noise_variance_bounds", noise_variance_bounds)
         if initial_lengthscales is None:
             self.initial_lengthscales: np.ndarray | None = None
         else:

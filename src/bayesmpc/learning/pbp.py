@@ -67,7 +67,7 @@ import numpy as np
 from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.relu_moments import relu_moments, relu_moments_sym
 from bayesmpc.learning.scaling import Standardizer
-from bayesmpc.validation import check_int, check_positive
+from bayesmpc.validation import check_bool, check_int, check_positive
 
 _LOG_2PI = math.log(2.0 * math.pi)
 #: Examples per call of the folded ADF function.
@@ -334,7 +334,8 @@ def _kernels(n_inputs: int, hidden: tuple[int, ...], jit: bool) -> Kernels:
 
 
 # -- the regressor ---------------------------------------------------------------------------
-def _check_shape(name: str, value: float) -> float:
+def check_gamma_shape(name: str, value: float) -> float:
+    """Check a Gamma hyperprior shape: a number > 1, so that the prior variance is finite."""
     value = check_positive(name, value)
     if value <= 1.0:
         raise ValueError(
@@ -343,7 +344,8 @@ def _check_shape(name: str, value: float) -> float:
     return value
 
 
-def _check_hidden(hidden: Any) -> tuple[int, ...]:
+def check_hidden(hidden: Any) -> tuple[int, ...]:
+    """Check hidden-layer widths: a non-empty sequence of integers >= 1."""
     try:
         widths = tuple(hidden)
     except TypeError as exc:
@@ -393,14 +395,12 @@ class PBPNetwork(Regressor):
         jit: bool = False,
     ) -> None:
         super().__init__()
-        if not isinstance(jit, bool | np.bool_):
-            raise TypeError(f"jit must be True or False, got {jit!r}")
-        self.jit = bool(jit)
-        self.hidden = _check_hidden(hidden)
+        self.jit = check_bool("jit", jit)
+        self.hidden = check_hidden(hidden)
         self.n_epochs = check_int("n_epochs", n_epochs, minimum=1)
-        self.prior_weight_shape = _check_shape("prior_weight_shape", prior_weight_shape)
+        self.prior_weight_shape = check_gamma_shape("prior_weight_shape", prior_weight_shape)
         self.prior_weight_rate = check_positive("prior_weight_rate", prior_weight_rate)
-        self.prior_noise_shape = _check_shape("prior_noise_shape", prior_noise_shape)
+        self.prior_noise_shape = check_gamma_shape("prior_noise_shape", prior_noise_shape)
         self.prior_noise_rate = check_positive("prior_noise_rate", prior_noise_rate)
         self.seed = check_int("seed", seed, minimum=0)
         # fitted state

@@ -27,7 +27,7 @@ from scipy.linalg import cho_solve, solve_triangular
 
 from bayesmpc.learning.gp import _GPBase, lower_triangular_dm, minimize_restarts
 from bayesmpc.learning.kernels import se_ard, se_ard_grad_x1, se_ard_sx, se_ard_with_log_grads
-from bayesmpc.validation import check_int, check_positive
+from bayesmpc.validation import check_bool, check_int, check_positive
 
 _LOG_2PI = math.log(2.0 * math.pi)
 #: Default jitter added to Kuu, relative to the signal variance.
@@ -189,9 +189,7 @@ class SparseGP(_GPBase):
     ) -> None:
         super().__init__(**settings)
         self.n_inducing = check_int("n_inducing", n_inducing, minimum=1)
-        if not isinstance(optimize_inducing, bool | np.bool_):
-            raise TypeError(f"optimize_inducing must be True or False, got {optimize_inducing!r}")
-        self.optimize_inducing = bool(optimize_inducing)
+        self.optimize_inducing = check_bool("optimize_inducing", optimize_inducing)
         self.jitter = check_positive("jitter", jitter)
         self._Z = np.zeros((0, 0))
         self._alpha_u = np.zeros(0)
