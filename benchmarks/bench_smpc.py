@@ -47,7 +47,7 @@ def exact_gp_of_size(run: Path, n: int, seed: int = 0) -> IndependentOutputs:
     """Exact GPs (hyperparameters optimized) on a seeded random subset of n training points."""
     X, Y = training_arrays(run)
     idx = np.random.default_rng(seed).choice(len(X), size=n, replace=False)
-    s = TrainingSettings(gp_subset_threshold=1e-9, gp_restarts=1)
+    s = TrainingSettings(gp=TrainingSettings().gp.replace(subset_threshold=1e-9, n_restarts=1))
     models = [make_regressor("gp", j, s).fit(X[idx], Y[idx, j]) for j in range(2)]
     return IndependentOutputs(models, ("X", "S"))
 

@@ -36,7 +36,8 @@ from bayesmpc.errors import (
 from bayesmpc.rundir import LOCK_NAME, run_lock
 
 SMALL = (
-    "[training]\nbnn_epochs = 2\nsparse_n_inducing = 10\ngp_restarts = 1\n"
+    "[training.bnn]\nn_epochs = 2\n[training.sparse_gp]\nn_inducing = 10\n"
+    "[training.gp]\nn_restarts = 1\n"
     "[closed_loop]\njit = false\n"
 )
 

@@ -27,3 +27,14 @@ def test_calibrated_pairs_round_trip_through_a_plain_dict():
 def test_bad_calibrated_entry_names_the_element(entry, message):
     with pytest.raises(ConfigError, match=message):
         CaseStudyConfig.from_dict({"closed_loop": {"calibrated": [entry]}})
+
+
+def test_a_partial_section_keeps_the_sections_own_defaults():
+    """``[training.bnn] n_epochs = 5`` keeps the case study's BNN priors, not PBPSettings'."""
+    default = CaseStudyConfig().training.bnn
+    assert default != type(default)()  # the section's default is not the class's
+    cfg = CaseStudyConfig.from_dict({"training": {"bnn": {"n_epochs": 5}}})
+    assert cfg.training.bnn == default.replace(n_epochs=5)
+    rows = {name: value for name, value, _ in CaseStudyConfig.describe()}
+    assert rows["training.bnn.n_epochs"] == default.n_epochs
+    assert rows["training.bnn.noise_prior"] == default.noise_prior

@@ -138,6 +138,10 @@ class Settings:
             hint = hints.get(name)
             key = f"{where}.{name}" if where else name
             if isinstance(hint, type) and issubclass(hint, Settings):
+                default = _field_default(cls, name)
+                if isinstance(default, Settings) and isinstance(value, dict):
+                    # a partial table overrides the section's default, not the class's
+                    value = _merge(default.to_dict(), value)
                 value = hint.from_dict(value, where=key)
             else:
                 value = _check_value(key, hint, value)
@@ -176,15 +180,38 @@ class Settings:
     @classmethod
     def describe(cls, prefix: str = "") -> list[tuple[str, Any, str]]:
         """(dotted name, default, doc) for every field, recursing into nested settings."""
-        rows: list[tuple[str, Any, str]] = []
-        defaults = cls()
-        for f in dataclasses.fields(cls):
-            value = getattr(defaults, f.name)
-            if isinstance(value, Settings):
-                rows.extend(type(value).describe(prefix=f"{prefix}{f.name}."))
-            else:
-                rows.append((f"{prefix}{f.name}", value, f.metadata.get("doc", "")))
-        return rows
+        return _describe(cls(), prefix)
+
+
+def _describe(settings: Settings, prefix: str) -> list[tuple[str, Any, str]]:
+    """(dotted name, value, doc) of every field of ``settings``, recursing into sections."""
+    rows: list[tuple[str, Any, str]] = []
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if isinstance(value, Settings):
+            rows.extend(_describe(value, f"{prefix}{f.name}."))
+        else:
+            rows.append((f"{prefix}{f.name}", value, f.metadata.get("doc", "")))
+    return rows
+
+
+def _field_default(cls: type, name: str) -> Any:
+    """The default value of field ``name`` of dataclass ``cls``."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return f.default
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with the entries of ``override``, merged into nested tables."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def _drop_none(d: dict[str, Any]) -> dict[str, Any]:

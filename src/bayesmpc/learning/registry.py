@@ -10,9 +10,8 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING
 
-from bayesmpc.learning.base import Regressor
-
 if TYPE_CHECKING:
+    from bayesmpc.learning.base import Regressor
     from bayesmpc.learning.settings import ModelSettings
 
 _SETTINGS = "bayesmpc.learning.settings"

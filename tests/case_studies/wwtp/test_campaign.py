@@ -19,7 +19,6 @@ from bayesmpc.case_studies.wwtp.campaign import (
     clopper_pearson_interval,
     finished_runs,
     format_summary,
-    load_models_from_files,
     read_model_files,
     read_runs,
     run_campaign,
@@ -28,7 +27,7 @@ from bayesmpc.case_studies.wwtp.campaign import (
     wilson_interval,
 )
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
-from bayesmpc.case_studies.wwtp.train import TrainingSettings, train_models
+from bayesmpc.case_studies.wwtp.train import TrainingSettings, load_models, train_models
 from bayesmpc.learning.multi_output import IndependentOutputs
 from tests.case_studies.wwtp.fake_episode import calls, fake_episode
 
@@ -42,7 +41,9 @@ def run_dir(tmp_path_factory) -> Path:
     rng = np.random.default_rng(0)
     X = rng.uniform(0.0, 1.0, (15, 2)) * [1000.0, 100.0]
     Y = rng.normal(size=(15, 2))
-    train_models(None, "gp", out, TrainingSettings(gp_restarts=1), X=X, Y=Y)
+    train_models(
+        None, "gp", out, TrainingSettings(gp=TrainingSettings().gp.replace(n_restarts=1)), X=X, Y=Y
+    )
     return out
 
 
@@ -247,12 +248,14 @@ def test_finished_runs_dedupes_and_filters_by_campaign():
 def test_models_travel_as_bytes_and_reload(run_dir):
     payload = read_model_files(run_dir)
     assert set(payload.files) == {"gp"} and "model.json" in payload.files["gp"]
-    models = load_models_from_files(payload.files)
+    models = load_models(payload.files)
     original = IndependentOutputs.load(run_dir / "gp")
     x = np.array([[500.0, 50.0]])
     np.testing.assert_allclose(models["gp"].predict(x)[0], original.predict(x)[0])
     with pytest.raises(ValueError, match="relative"):
-        load_models_from_files({"gp": {"../evil.json": b"{}"}})
+        load_models({"gp": {"../evil.json": b"{}"}})
+    with pytest.raises(ValueError, match="unknown model kind"):
+        load_models({"../gp": {"model.json": b"{}"}})
 
 
 def test_cached_controller_builds_once_per_models_and_config():

@@ -18,7 +18,6 @@ from bayesmpc.case_studies.wwtp.reproduce import (
     STAGES,
     directory_lock,
     quick_config,
-    training_settings_for,
 )
 from bayesmpc.io import write_json
 from bayesmpc.stages import StageRunner, path_digest, stage_key
@@ -128,13 +127,15 @@ def test_directory_lock_refuses_a_second_run(tmp_path: Path) -> None:
 
 
 # -- configuration ------------------------------------------------------------------------
-def test_training_settings_are_split_by_model() -> None:
-    training = CaseStudyConfig().training.to_dict()
-    bnn = training_settings_for("bnn", training)
-    gp = training_settings_for("gp", training)
-    assert "bnn_epochs" in bnn and "gp_restarts" not in bnn and "seed" in bnn
-    assert "gp_restarts" in gp and "bnn_epochs" not in gp and "sparse_n_inducing" not in gp
-    assert "sparse_n_inducing" in training_settings_for("sparse-gp", training)
+def test_each_model_depends_on_its_own_training_section() -> None:
+    training = CaseStudyConfig().training
+    assert set(training.for_kind("bnn")) == {"bnn", "seed", "support_lengthscale"}
+    assert set(training.for_kind("gp")) == {"gp", "seed", "support_lengthscale"}
+    assert set(training.for_kind("sparse-gp")) == {"sparse_gp", "seed", "support_lengthscale"}
+    assert training.for_kind("bnn")["bnn"]["jit"] is False  # the JIT is in the BNN's key
+    changed = training.replace(bnn=training.bnn.replace(n_epochs=3))
+    assert changed.for_kind("gp") == training.for_kind("gp")
+    assert changed.for_kind("bnn") != training.for_kind("bnn")
 
 
 def test_quick_config_crosses_the_band_start() -> None:

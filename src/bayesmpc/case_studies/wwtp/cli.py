@@ -33,9 +33,10 @@ from bayesmpc.errors import (
 )
 from bayesmpc.interrupt import handling_signals
 from bayesmpc.interrupt import requested as requested_interrupt
+from bayesmpc.learning.registry import known_kinds
 
 Handler = Callable[[argparse.Namespace], int]
-MODEL_KINDS = ("gp", "sparse-gp", "bnn")
+MODEL_KINDS = known_kinds()
 
 
 def _out_dir(value: str) -> Path:

@@ -24,6 +24,7 @@ from bayesmpc.case_studies.wwtp.case_study import (
     tracking_ocp,
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, funnel_bounds
+from bayesmpc.case_studies.wwtp.train import load_models
 from bayesmpc.control.feedback import linearize, lqr_gain
 from bayesmpc.control.hybrid import HybridModel, state_features
 from bayesmpc.control.mpc import MPC
@@ -222,16 +223,6 @@ class ClosedLoopSettings(Settings):
     def target_rate(self) -> float:
         """The violation rate the chance constraint promises, 1 - probability."""
         return 1.0 - self.probability
-
-
-def load_models(run_dir: str | os.PathLike) -> dict[str, IndependentOutputs]:
-    """Every trained model bundle found in ``run_dir`` (``run_dir/<kind>/model.json``)."""
-    run_dir = Path(run_dir)
-    return {
-        k: IndependentOutputs.load(run_dir / k)
-        for k in known_kinds()
-        if (run_dir / k / "model.json").is_file()
-    }
 
 
 def model_kind(name: str) -> str | None:

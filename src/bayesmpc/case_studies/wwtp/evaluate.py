@@ -77,10 +77,12 @@ from bayesmpc.case_studies.wwtp.train import (
     OUTPUTS,
     TrainingSettings,
     ensure_support,
+    load_models,
     make_regressor,
     training_arrays,
 )
 from bayesmpc.control.hybrid import HybridModel
+from bayesmpc.errors import ArtifactError, ConfigError, MissingInputError
 from bayesmpc.io import atomic_write_text, read_json, write_json
 from bayesmpc.learning.metrics import (
     calibration_curve,
@@ -90,6 +92,7 @@ from bayesmpc.learning.metrics import (
     rmse,
 )
 from bayesmpc.learning.multi_output import IndependentOutputs
+from bayesmpc.learning.registry import known_kinds
 from bayesmpc.learning.scaling import Standardizer
 from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
@@ -104,7 +107,7 @@ from bayesmpc.validation import (
 if TYPE_CHECKING:
     from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 
-MODEL_KINDS = ("gp", "sparse-gp", "bnn")
+MODEL_KINDS = known_kinds()
 MODEL_LABELS = {"gp": "GP", "sparse-gp": "sparse GP", "bnn": "BNN"}
 COVERAGE_LEVEL = 0.9
 _STATE_NAMES = {"X": "biomass", "S": "substrate"}
@@ -174,42 +177,6 @@ class EvaluationSettings(Settings):
             raise ValueError(f"heatmap_padding must lie in [0, 1), got {self.heatmap_padding}")
 
 
-# -- discovery -----------------------------------------------------------------------------
-def available_models(run_dir: str | os.PathLike) -> tuple[str, ...]:
-    """Model kinds with a ``run_dir/<kind>/model.json``, in :data:`MODEL_KINDS` order."""
-    return tuple(k for k in MODEL_KINDS if (Path(run_dir) / k / "model.json").is_file())
-
-
-def load_models(
-    run_dir: str | os.PathLike, models: Sequence[str] | None = None
-) -> dict[str, IndependentOutputs]:
-    """Load the requested (default: all available) trained models of a run directory."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise NotADirectoryError(f"run directory {run_dir} does not exist")
-    present = available_models(run_dir)
-    if models is None:
-        models = present
-        if not models:
-            raise FileNotFoundError(
-                f"no trained model in {run_dir} (looked for {', '.join(MODEL_KINDS)}/model.json); "
-                "run `bayesmpc train` first"
-            )
-    out = {}
-    for kind in models:
-        check_choice("model", kind, MODEL_KINDS)
-        if kind not in present:
-            raise FileNotFoundError(f"no trained {kind} model: {run_dir / kind / 'model.json'}")
-        bundle = IndependentOutputs.load(run_dir / kind, features=FEATURES)
-        if bundle.output_names != OUTPUTS or bundle.n_features != len(FEATURES):
-            raise ValueError(
-                f"{run_dir / kind} predicts {bundle.output_names} from {bundle.n_features} "
-                f"features; expected outputs {OUTPUTS} from features {FEATURES}"
-            )
-        out[kind] = bundle
-    return out
-
-
 # -- test-set metrics ----------------------------------------------------------------------
 def output_metrics(y: np.ndarray, mean: np.ndarray, var: np.ndarray) -> dict[str, Any]:
     """The :data:`METRIC_KEYS` of one output (units of ``y``)."""
@@ -245,11 +212,21 @@ def split_metrics(
 
 
 def model_training_settings(run_dir: str | os.PathLike, kind: str) -> TrainingSettings:
-    """The training settings recorded in ``run_dir/<kind>/summary.json`` (default if absent)."""
+    """The training settings recorded in ``run_dir/<kind>/summary.json`` (default if absent).
+
+    A summary of an older bayesmpc (flat ``gp_*``/``sparse_*``/``bnn_*`` keys) is an
+    ``ArtifactError`` that asks for retraining.
+    """
     path = Path(run_dir) / kind / "summary.json"
     if not path.is_file():
         return TrainingSettings()
-    return TrainingSettings.from_dict(read_json(path).get("settings", {}))
+    try:
+        return TrainingSettings.from_dict(read_json(path).get("settings", {}))
+    except ConfigError as exc:
+        raise ArtifactError(
+            f"{path} does not record training settings this bayesmpc reads ({exc}); "
+            f"retrain the model (`bayesmpc train --model {kind}`)"
+        ) from exc
 
 
 def leave_one_run_out(
@@ -840,6 +817,11 @@ def evaluate_run(
     data_dir = Path(data_dir) if data_dir is not None else run_dir
     settings = getattr(config, "evaluation", None) or EvaluationSettings()
     bundles = load_models(run_dir, models)
+    if not bundles:
+        raise MissingInputError(
+            f"no trained model in {run_dir} (looked for {', '.join(MODEL_KINDS)}/model.json); "
+            "run `bayesmpc train` first"
+        )
     wwtp = dataset_wwtp(data_dir)
     X_train, Y_train = training_arrays(data_dir, "train")
     X_test, Y_test = training_arrays(data_dir, "test")

@@ -83,10 +83,10 @@ def _setup(results: Mapping[str, Any], quick: bool) -> list[Block]:
         f"(horizon {d['horizon']}) on the noisy Contois plant: {n['n_points']} transitions, "
         f"{n['n_train']} for training and {n['n_test']} for testing.",
         f"Models of the mismatch d (one per output X, S): exact GP on the training subset thinned "
-        f"at distance {tr['gp_subset_threshold']:g} (standardized), sparse GP with "
-        f"{tr['sparse_n_inducing']} inducing points on the whole training split, and a BNN "
-        f"({', '.join(str(h) for h in tr['bnn_hidden'])} ReLU units) trained by PBP for "
-        f"{tr['bnn_epochs']} epochs.",
+        f"at distance {tr['gp']['subset_threshold']:g} (standardized), sparse GP with "
+        f"{tr['sparse_gp']['n_inducing']} inducing points on the whole training split, and a BNN "
+        f"({', '.join(str(h) for h in tr['bnn']['hidden'])} ReLU units) trained by PBP for "
+        f"{tr['bnn']['n_epochs']} epochs.",
         f"Closed loop: {cl['days']:g} d, horizon N = {cl['horizon']}, biomass band from "
         f"t = {band:g} d, chance-constraint probability {cl['probability']:g} "
         f"({cl['tightening']} tightening); controllers {', '.join(cl['controllers'])}.",

@@ -16,8 +16,10 @@ run directory of the single-stage commands):
 
 Then ``results.json`` (see ``docs/results-schema.md``) is written. Each stage's cache
 key covers its settings (only the configuration sections it reads, the seed) and the
-content of its input files, so changing e.g. ``training.bnn_epochs`` redoes
-``train-bnn`` and what depends on the BNN, and nothing else. Records live in
+content of its input files, so changing e.g. ``training.bnn.n_epochs`` redoes
+``train-bnn`` and what depends on the BNN, and nothing else (each model's training
+depends on its own section of ``training`` and the shared ``seed`` and
+``support_lengthscale``). Records live in
 ``DIR/stages/<stage>.json`` (see :mod:`bayesmpc.stages`), with the
 content hashes of the files each stage read and wrote: an output that was truncated,
 edited or replaced since is recomputed (the changed file is kept under
@@ -45,6 +47,7 @@ from bayesmpc import __version__
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 from bayesmpc.errors import ForeignDataError, RunDirectoryLockedError
 from bayesmpc.io import read_json, write_json
+from bayesmpc.learning.registry import known_kinds
 from bayesmpc.rundir import run_lock
 from bayesmpc.stages import StageRunner, canonical_json
 
@@ -58,7 +61,7 @@ STAGES = (
     "timing",
     "report",
 )
-MODEL_KINDS = ("gp", "sparse-gp", "bnn")
+MODEL_KINDS = known_kinds()
 RESULTS_FILE = "results.json"
 STAGE_OUTPUTS: dict[str, list[str]] = {
     "data": ["dataset.csv", "dataset.json"],
@@ -90,7 +93,7 @@ QUICK_OVERRIDES: dict[str, Any] = {
     "data": {"runs": 2, "days": 20.0},
     # A small sparse GP and 5 PBP epochs. The GP restarts stay: near the steady state
     # the labels are mostly noise and a single start lands on length scales at the bound.
-    "training": {"bnn_epochs": 5, "sparse_n_inducing": 10},
+    "training": {"bnn": {"n_epochs": 5}, "sparse_gp": {"n_inducing": 10}},
     # A shorter step response and coarser heat maps.
     "evaluation": {"step_days": 10.0, "heatmap_resolution": 60},
     # 8 d of closed loop (64 steps) instead of 50 d, without the C compilation of the
@@ -130,17 +133,6 @@ def _merge(base: dict[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
 def quick_config(config: CaseStudyConfig) -> CaseStudyConfig:
     """``config`` with :data:`QUICK_OVERRIDES` applied."""
     return CaseStudyConfig.from_dict(_merge(config.to_dict(), QUICK_OVERRIDES))
-
-
-def training_settings_for(kind: str, training: Mapping[str, Any]) -> dict[str, Any]:
-    """The training settings a ``kind`` model depends on (by field-name prefix).
-
-    ``gp_*`` fields belong to both GPs, ``sparse_*`` to the sparse GP, ``bnn_*`` to
-    the BNN; unprefixed fields (e.g. ``seed``) to all three.
-    """
-    own = {"gp": ("gp_",), "sparse-gp": ("gp_", "sparse_"), "bnn": ("bnn_",)}[kind]
-    prefixed = ("gp_", "sparse_", "bnn_")
-    return {k: v for k, v in training.items() if k.startswith(own) or not k.startswith(prefixed)}
 
 
 # -- locking ------------------------------------------------------------------------------
@@ -313,7 +305,7 @@ def reproduce(
             for kind in MODEL_KINDS:
                 step(
                     f"train-{kind}",
-                    {"model": kind, "training": training_settings_for(kind, c["training"])},
+                    {"model": kind, "training": cfg.training.for_kind(kind)},
                     lambda kind=kind: _train_stage(out, cfg, kind),
                     inputs=data_in,
                     outputs=STAGE_OUTPUTS[f"train-{kind}"],

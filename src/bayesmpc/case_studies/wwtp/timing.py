@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bayesmpc.io import read_json, write_json
+from bayesmpc.io import read_json, to_jsonable, write_json
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice, check_int, check_probability
 
@@ -190,12 +190,8 @@ def _fit_bundle(
                     "initial_lengthscales": hyperparameters[j]["lengthscales"],
                     "initial_signal_variance": hyperparameters[j]["signal_variance"],
                 }
-            model = ExactGP(
-                noise_variance=s.gp_noise_variance[j],
-                n_restarts=config.timing.gp_restarts,
-                seed=s.seed,
-                **fixed,
-            )
+            gp = s.gp.replace(subset_threshold=0.0, n_restarts=config.timing.gp_restarts)
+            model = ExactGP(**{**gp.for_output(j), **fixed}, seed=s.seed)
         else:
             model = make_regressor(kind, j, s)
         models.append(model.fit(X, Y[:, j]))
@@ -372,12 +368,9 @@ def _reusable_sparse(run_dir: Path, config: CaseStudyConfig, n_train: int) -> Pa
     if not (folder / "model.json").is_file() or not (folder / "summary.json").is_file():
         return None
     summary = read_json(folder / "summary.json")
-    trained = summary.get("settings", {})
-    ours = config.training.to_dict()
     if summary.get("n_train_points") != n_train:
         return None
-    # Every training setting but the BNN's may matter to the sparse GP.
-    if any(trained.get(k) != v for k, v in ours.items() if not k.startswith("bnn_")):
+    if summary.get("settings") != to_jsonable(config.training.for_kind("sparse-gp")):
         return None
     return folder
 
@@ -571,7 +564,7 @@ def timing_study(
         },
         "n_train": n_train,
         "skipped_gp_sizes": [n for n in t.gp_sizes if n > n_train],
-        "sparse_n_inducing": config.training.sparse_n_inducing,
+        "sparse_n_inducing": config.training.sparse_gp.n_inducing,
         "jobs": jobs,
         "gp": groups["gp"],
         "sparse_gp": groups["sparse_gp"],

@@ -4,53 +4,66 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 
 from bayesmpc.case_studies.wwtp.data import load_dataset
+from bayesmpc.errors import ConfigError
 from bayesmpc.io import write_json
 from bayesmpc.learning.base import Regressor
+from bayesmpc.learning.bundles import ModelFiles
+from bayesmpc.learning.bundles import load_models as load_bundles
 from bayesmpc.learning.multi_output import IndependentOutputs
-from bayesmpc.learning.registry import known_kinds, regressor_class
+from bayesmpc.learning.registry import build_regressor, known_kinds
+from bayesmpc.learning.settings import GPSettings, ModelSettings, PBPSettings, SparseGPSettings
 from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
-from bayesmpc.validation import check_choice
+from bayesmpc.validation import check_choice, check_int, check_positive
 
 FEATURES = ("X", "S")
 OUTPUTS = ("X", "S")
 
 
+#: Where each flat training key of bayesmpc <= 0.1 went (configs with them are refused).
+MOVED_KEYS: dict[str, str] = {
+    "gp_subset_threshold": "[training.gp] subset_threshold",
+    "gp_noise_variance": "[training.gp] noise_variance and [training.sparse_gp] noise_variance",
+    "gp_restarts": "[training.gp] n_restarts",
+    "sparse_n_inducing": "[training.sparse_gp] n_inducing",
+    "sparse_max_iter": "[training.sparse_gp] max_iter",
+    "sparse_restarts": "[training.sparse_gp] n_restarts",
+    "bnn_hidden": "[training.bnn] hidden",
+    "bnn_epochs": "[training.bnn] n_epochs",
+    "bnn_weight_prior": "[training.bnn] weight_prior",
+    "bnn_noise_prior_X": "[training.bnn] noise_prior (its first pair: X)",
+    "bnn_noise_prior_S": "[training.bnn] noise_prior (its second pair: S)",
+}
+
+#: The section of each model kind in :class:`TrainingSettings`.
+SECTIONS: dict[str, str] = {kind: kind.replace("-", "_") for kind in known_kinds()}
+
+
 @dataclass(frozen=True)
 class TrainingSettings(Settings):
-    """Settings of the learned mismatch models (spec sections 5 and 6)."""
+    """Settings of the learned mismatch models (spec sections 5 and 6): one section per
+    model kind, and the seed and data support they share."""
 
-    gp_subset_threshold: float = setting(
-        0.2, "distance threshold of the GP's training subset, standardized features"
+    gp: GPSettings = setting(
+        GPSettings(noise_variance=(0.1, 0.01), subset_threshold=0.2),
+        "exact GP per output (X, S) on the distance-thinned training subset",
     )
-    gp_noise_variance: tuple[float, ...] = setting(
-        (0.1, 0.01), "fixed GP noise variance per output (X, S), standardized units"
+    sparse_gp: SparseGPSettings = setting(
+        # 100 L-BFGS iterations: measured, the bound is converged by then
+        SparseGPSettings(noise_variance=(0.1, 0.01), n_restarts=0, max_iter=100),
+        "sparse VFE GP per output (X, S) on the whole training split",
     )
-    gp_restarts: int = setting(3, "seeded restarts of the GP hyperparameter optimization")
-    sparse_n_inducing: int = setting(50, "inducing points of the sparse GP (VFE)")
-    sparse_max_iter: int = setting(
-        100, "L-BFGS iterations of the sparse GP (measured: the bound is converged by 100)"
-    )
-    sparse_restarts: int = setting(
-        0, "extra restarts of the sparse GP's joint inducing-point/hyperparameter optimization"
-    )
-    bnn_hidden: tuple[int, ...] = setting((50,), "hidden ReLU layer widths of the BNN")
-    bnn_epochs: int = setting(10, "PBP training epochs")
-    bnn_weight_prior: tuple[float, ...] = setting(
-        (6.0, 6.0), "Gamma (shape, rate) hyperprior on the weight prior precision"
-    )
-    bnn_noise_prior_X: tuple[float, ...] = setting(
-        (40.0, 40.0), "Gamma (shape, rate) hyperprior on the noise precision of BNN_X"
-    )
-    bnn_noise_prior_S: tuple[float, ...] = setting(
-        (6.0, 6.0), "Gamma (shape, rate) hyperprior on the noise precision of BNN_S"
+    bnn: PBPSettings = setting(
+        PBPSettings(n_epochs=10, noise_prior=((40.0, 40.0), (6.0, 6.0))),
+        "PBP Bayesian neural network per output (X, S)",
     )
     seed: int = setting(0, "seed of restarts, inducing-point initialization and PBP")
     support_lengthscale: float = setting(
@@ -60,45 +73,54 @@ class TrainingSettings(Settings):
     )
 
     def validate(self) -> None:
-        if not self.support_lengthscale > 0:
-            raise ValueError(f"support_lengthscale must be > 0, got {self.support_lengthscale}")
-        if len(self.gp_noise_variance) != len(OUTPUTS):
-            raise ValueError(f"gp_noise_variance needs {len(OUTPUTS)} entries")
-        for name in ("bnn_weight_prior", "bnn_noise_prior_X", "bnn_noise_prior_S"):
-            if len(getattr(self, name)) != 2:
-                raise ValueError(f"{name} must be (shape, rate)")
+        check_int("seed", self.seed)
+        check_positive("support_lengthscale", self.support_lengthscale)
+        for kind, section in SECTIONS.items():
+            try:
+                self.model(kind).check_outputs(len(OUTPUTS))
+            except ValueError as exc:
+                raise ValueError(f"{section}.{exc}") from exc
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None = None, where: str = "") -> Self:
+        """As :meth:`Settings.from_dict`; a flat key of an older configuration is an error
+        that says where it moved."""
+        moved = sorted(set(data or {}) & set(MOVED_KEYS)) if isinstance(data, dict) else []
+        if moved:
+            section = where or cls.__name__
+            raise ConfigError(
+                f"{section}: the flat model settings moved into one section per model: "
+                + "; ".join(f"{k} is now {MOVED_KEYS[k]}" for k in moved)
+            )
+        return super().from_dict(data, where)
+
+    def model(self, kind: str) -> ModelSettings:
+        """The settings section of model ``kind`` (``"gp"``, ``"sparse-gp"``, ``"bnn"``)."""
+        check_choice("model", kind, tuple(SECTIONS))
+        return getattr(self, SECTIONS[kind])
+
+    def for_kind(self, kind: str) -> dict[str, Any]:
+        """The settings a ``kind`` model depends on, as a dict: its own section and the
+        shared fields (the stage cache key of its training)."""
+        check_choice("model", kind, tuple(SECTIONS))
+        own = SECTIONS[kind]
+        return {k: v for k, v in self.to_dict().items() if k == own or k not in SECTIONS.values()}
 
 
 def make_regressor(kind: str, output_index: int, settings: TrainingSettings) -> Regressor:
     """An unfitted regressor of ``kind`` for output ``output_index`` with the case-study settings."""
-    check_choice("model", kind, known_kinds())
-    cls = regressor_class(kind)
-    s = settings
-    if kind == "gp":
-        return cls(
-            noise_variance=s.gp_noise_variance[output_index],
-            n_restarts=s.gp_restarts,
-            seed=s.seed,
-            subset_threshold=s.gp_subset_threshold,
-        )
-    if kind == "sparse-gp":
-        return cls(
-            noise_variance=s.gp_noise_variance[output_index],
-            n_restarts=s.sparse_restarts,
-            max_iter=s.sparse_max_iter,
-            seed=s.seed,
-            n_inducing=s.sparse_n_inducing,
-        )
-    noise = s.bnn_noise_prior_X if OUTPUTS[output_index] == "X" else s.bnn_noise_prior_S
-    return cls(
-        hidden=tuple(s.bnn_hidden),
-        n_epochs=s.bnn_epochs,
-        prior_weight_shape=s.bnn_weight_prior[0],
-        prior_weight_rate=s.bnn_weight_prior[1],
-        prior_noise_shape=noise[0],
-        prior_noise_rate=noise[1],
-        seed=s.seed,
-    )
+    return build_regressor(kind, settings.model(kind), output_index, settings.seed)
+
+
+def load_models(
+    source: str | os.PathLike | ModelFiles, kinds: Sequence[str] | None = None
+) -> dict[str, IndependentOutputs]:
+    """The case study's trained models (features and outputs ``X``, ``S``) by kind.
+
+    ``source``: a run directory (``DIR/<kind>/``) or the same files by value; ``kinds``:
+    which (default: every kind present). See :func:`bayesmpc.learning.bundles.load_models`.
+    """
+    return load_bundles(source, kinds, features=FEATURES, outputs=OUTPUTS)
 
 
 def training_arrays(
@@ -139,7 +161,7 @@ def fit_models(
     summary = {
         "model": kind,
         "n_train_points": int(X.shape[0]),
-        "settings": settings.to_dict(),
+        "settings": settings.for_kind(kind),
         "outputs": per_output,
         "support": support.to_dict(),
     }

@@ -45,7 +45,6 @@ from bayesmpc.case_studies.wwtp.campaign.engine import (
 from bayesmpc.case_studies.wwtp.campaign.payload import (
     ModelPayload,
     cached_controller,
-    load_models_from_files,
     read_model_files,
     worker_config,
     worker_models,
@@ -99,7 +98,6 @@ __all__ = [
     "closed_loop_episode",
     "finished_runs",
     "format_summary",
-    "load_models_from_files",
     "open_client",
     "proportion",
     "read_model_files",

@@ -2,9 +2,9 @@
 
 The trained models travel to the workers *by value* in the safe model format: the
 bytes of every file of ``run_dir/<kind>/`` (JSON + NPZ, never a pickle), scattered
-once per campaign. A worker writes them into a private temporary directory, loads
-them with :meth:`IndependentOutputs.load` and caches the result by the content
-digest; each worker (and thread) builds each controller once and reuses it for all
+once per campaign. A worker loads them with
+:func:`~bayesmpc.case_studies.wwtp.train.load_models` (through a private temporary
+directory) and caches the result by the content digest; each worker (and thread) builds each controller once and reuses it for all
 its runs. The configuration travels as a plain dict. Only plain JSON-ready dicts
 come back; no solver or CasADi object is ever pickled.
 """
@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
+from bayesmpc.case_studies.wwtp.train import load_models
 from bayesmpc.io import to_jsonable
 from bayesmpc.learning.registry import known_kinds
 
@@ -68,29 +68,6 @@ def read_model_files(run_dir: str | os.PathLike) -> ModelPayload:
     return ModelPayload(files, _digest(files))
 
 
-def _safe_relative(rel: str) -> Path:
-    path = Path(rel)
-    if path.is_absolute() or ".." in path.parts or not path.parts:
-        raise ValueError(f"model file path {rel!r} must be relative and stay inside its folder")
-    return path
-
-
-def load_models_from_files(files: Mapping[str, Mapping[str, bytes]]) -> dict[str, Any]:
-    """``{kind: IndependentOutputs}`` from model bytes, via a private temporary directory."""
-    from bayesmpc.learning.multi_output import IndependentOutputs
-
-    models: dict[str, Any] = {}
-    with tempfile.TemporaryDirectory(prefix="bayesmpc-models-") as tmp:
-        for kind, entries in files.items():
-            folder = Path(tmp) / kind
-            for rel, data in entries.items():
-                target = folder / _safe_relative(rel)
-                target.parent.mkdir(parents=True, exist_ok=True)
-                target.write_bytes(data)
-            models[kind] = IndependentOutputs.load(folder)
-    return models
-
-
 # --------------------------------------------------------------- worker-side caches
 
 _CACHE_LOCK = threading.Lock()
@@ -116,7 +93,7 @@ def _remember(cache: OrderedDict, key: Any, make: Callable[[], Any]) -> Any:
 
 def worker_models(payload: ModelPayload) -> dict[str, Any]:
     """The models of ``payload``, loaded once per worker process (keyed by digest)."""
-    return _remember(_MODEL_CACHE, payload.digest, lambda: load_models_from_files(payload.files))
+    return _remember(_MODEL_CACHE, payload.digest, lambda: load_models(payload.files))
 
 
 def _config_key(config_dict: Mapping[str, Any]) -> str:
