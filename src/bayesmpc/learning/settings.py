@@ -58,7 +58,7 @@ class ModelSettings(Settings):
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None = None, where: str = "") -> Self:
-        """As :meth:`Settings.from_dict`; a per-output field may also be one entry."""
+        """As ``Settings.from_dict``; a per-output field may also be one entry."""
         if isinstance(data, dict):
             data = {k: cls._entries(v) if k in cls.per_output else v for k, v in data.items()}
         return super().from_dict(data, where)

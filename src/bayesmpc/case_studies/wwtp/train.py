@@ -83,7 +83,7 @@ class TrainingSettings(Settings):
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | None = None, where: str = "") -> Self:
-        """As :meth:`Settings.from_dict`; a flat key of an older configuration is an error
+        """As ``Settings.from_dict``; a flat key of an older configuration is an error
         that says where it moved."""
         moved = sorted(set(data or {}) & set(MOVED_KEYS)) if isinstance(data, dict) else []
         if moved:
