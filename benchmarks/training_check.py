@@ -18,15 +18,14 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from refactor_check import code_commit  # the same record of the code that ran
 from tqdm.auto import tqdm
 
-import bayesmpc
 from bayesmpc.case_studies.wwtp.train import TrainingSettings, fit_models
 from bayesmpc.io import read_json, sha256_file, to_jsonable, write_json
 
@@ -46,18 +45,6 @@ def model_digest(model: Any) -> str:
     fitted = {k: v for k, v in meta.items() if k not in NOT_COMPARED}
     h.update(json.dumps(to_jsonable(fitted), sort_keys=True).encode())
     return h.hexdigest()
-
-
-def code_commit() -> dict[str, Any]:
-    """The git commit of the imported ``bayesmpc`` sources and whether they had edits."""
-    src = Path(bayesmpc.__file__).resolve().parent
-
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", *args], cwd=src, capture_output=True, text=True, check=True
-        ).stdout.strip()
-
-    return {"commit": git("rev-parse", "HEAD"), "edited": bool(git("status", "--porcelain", "."))}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import tomllib
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Self
 
@@ -141,7 +142,7 @@ class Settings:
                 default = _field_default(cls, name)
                 if isinstance(default, Settings) and isinstance(value, dict):
                     # a partial table overrides the section's default, not the class's
-                    value = _merge(default.to_dict(), value)
+                    value = merge_tables(default.to_dict(), value)
                 value = hint.from_dict(value, where=key)
             else:
                 value = _check_value(key, hint, value)
@@ -203,12 +204,12 @@ def _field_default(cls: type, name: str) -> Any:
     return f.default
 
 
-def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+def merge_tables(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
     """``base`` with the entries of ``override``, merged into nested tables."""
     out = dict(base)
     for key, value in override.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = merge_tables(out[key], value)
         else:
             out[key] = value
     return out

@@ -49,6 +49,7 @@ from bayesmpc.errors import ForeignDataError, RunDirectoryLockedError
 from bayesmpc.io import read_json, write_json
 from bayesmpc.learning.registry import known_kinds
 from bayesmpc.rundir import run_lock
+from bayesmpc.settings import merge_tables
 from bayesmpc.stages import StageRunner, canonical_json
 
 STAGES = (
@@ -120,19 +121,9 @@ class ReproduceLockedError(RunDirectoryLockedError):
 
 
 # -- configuration ------------------------------------------------------------------------
-def _merge(base: dict[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in override.items():
-        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 def quick_config(config: CaseStudyConfig) -> CaseStudyConfig:
     """``config`` with :data:`QUICK_OVERRIDES` applied."""
-    return CaseStudyConfig.from_dict(_merge(config.to_dict(), QUICK_OVERRIDES))
+    return CaseStudyConfig.from_dict(merge_tables(config.to_dict(), QUICK_OVERRIDES))
 
 
 # -- locking ------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ FEATURES = ("X", "S")
 OUTPUTS = ("X", "S")
 
 
-#: Where each flat training key of bayesmpc <= 0.1 went (configs with them are refused).
+#: Where each flat training key of earlier versions went (configs with them are refused).
 MOVED_KEYS: dict[str, str] = {
     "gp_subset_threshold": "[training.gp] subset_threshold",
     "gp_noise_variance": "[training.gp] noise_variance and [training.sparse_gp] noise_variance",
