@@ -456,7 +456,7 @@ class ExactGP(_GPBase):
     - ``optimize``: ``False`` keeps ``initial_*`` and ``noise_variance`` fixed;
     - ``subset_threshold``: if set, fit on :func:`~bayesmpc.learning.subset.distance_subset` of the
       standardized inputs with this threshold (standardization uses all points);
-    - ``lengthscale_bounds`` [1e-2, 1e2], ``signal_variance_bounds`` [1e-3, 1e2],
+    - ``lengthscale_bounds`` [1e-2, 1e2], ``signal_variance_bounds`` [1e-3, 1e4],
       ``noise_variance_bounds`` [1e-6, 10]: box for the optimizer;
     - ``max_iter``: L-BFGS-B iterations per start.
 
