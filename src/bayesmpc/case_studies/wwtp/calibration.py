@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bayesmpc.io import read_json, write_json
+from bayesmpc import read_json, write_json
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice, check_int
 

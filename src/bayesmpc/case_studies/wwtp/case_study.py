@@ -5,6 +5,14 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from bayesmpc import (
+    MPC,
+    CovariancePropagation,
+    HybridModel,
+    TrackingOCP,
+    discretize,
+    reference_integrator,
+)
 from bayesmpc.case_studies.wwtp.plant import (
     INPUTS,
     PARAMS,
@@ -14,11 +22,6 @@ from bayesmpc.case_studies.wwtp.plant import (
     funnel_bounds,
     monod_model,
 )
-from bayesmpc.control.hybrid import HybridModel
-from bayesmpc.control.mpc import MPC
-from bayesmpc.control.ocp import TrackingOCP
-from bayesmpc.control.propagation import CovariancePropagation
-from bayesmpc.systems.base import discretize, reference_integrator
 
 NAMES = (STATES, INPUTS, PARAMS)
 UNITS = {"X": "mg/L", "S": "mg/L", "F": "L/d", "Sf": "mg/L"}

@@ -15,6 +15,21 @@ from typing import Any
 
 import numpy as np
 
+from bayesmpc import (
+    MPC,
+    GaussianProcessForecast,
+    HybridModel,
+    IndependentOutputs,
+    KnownFuture,
+    TimeKernel,
+    Trajectory,
+    classify_violations,
+    coarse_grid,
+    linearize,
+    lqr_gain,
+    simulate,
+    state_features,
+)
 from bayesmpc.case_studies.wwtp.case_study import (
     NAMES,
     band_bounds,
@@ -25,25 +40,12 @@ from bayesmpc.case_studies.wwtp.case_study import (
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, funnel_bounds
 from bayesmpc.case_studies.wwtp.train import load_models
-from bayesmpc.control.coarse import coarse_grid
-from bayesmpc.control.feedback import linearize, lqr_gain
-from bayesmpc.control.hybrid import HybridModel, state_features
-from bayesmpc.control.mpc import MPC
 from bayesmpc.control.ocp import EDGE_ALLOCATIONS, TIGHTENINGS
 from bayesmpc.control.solvers import HESSIANS
-from bayesmpc.disturbances.base import KnownFuture
-from bayesmpc.disturbances.gp_forecast import GaussianProcessForecast, TimeKernel
-from bayesmpc.learning.multi_output import IndependentOutputs
 from bayesmpc.learning.registry import known_kinds
 from bayesmpc.settings import Settings, setting
-from bayesmpc.simulation.closed_loop import simulate
-from bayesmpc.simulation.diagnosis import (
-    calibration_counts,
-    classify_violations,
-    standardized_errors,
-)
+from bayesmpc.simulation.diagnosis import calibration_counts, standardized_errors
 from bayesmpc.simulation.noise import gaussian_noise
-from bayesmpc.simulation.trajectory import Trajectory
 from bayesmpc.validation import check_int, check_nonnegative, check_positive, check_probability
 
 KIND_OF = {"gp": "gp", "sparse-gp": "sparse-gp", "bnn": "bnn"}
@@ -478,15 +480,10 @@ def compare_controllers(
     import pandas as pd
     from tqdm.auto import tqdm
 
+    from bayesmpc import read_json, write_json
     from bayesmpc.case_studies.wwtp.closed_loop_figure import closed_loop_figure
     from bayesmpc.errors import ArtifactError, ComputationError
-    from bayesmpc.io import (
-        atomic_write_bytes,
-        atomic_write_text,
-        read_json,
-        to_jsonable,
-        write_json,
-    )
+    from bayesmpc.io import atomic_write_bytes, atomic_write_text, to_jsonable
 
     run_dir = Path(run_dir)
     names = tuple(controllers or cl.controllers)

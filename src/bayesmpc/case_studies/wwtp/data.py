@@ -12,14 +12,13 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from bayesmpc import __version__
+from bayesmpc import __version__, read_json, simulate, write_json
 from bayesmpc.case_studies.wwtp.case_study import NAMES, nominal_mpc, nominal_step, plant_step
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings
 from bayesmpc.control.solvers import SOLVERS
 from bayesmpc.errors import DataError, MissingInputError
-from bayesmpc.io import atomic_write_text, read_json, write_json
+from bayesmpc.io import atomic_write_text
 from bayesmpc.settings import Settings, setting
-from bayesmpc.simulation.closed_loop import simulate
 from bayesmpc.simulation.noise import gaussian_noise
 from bayesmpc.validation import check_choice, check_int, check_positive
 

@@ -69,6 +69,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import fsolve
 
+from bayesmpc import HybridModel, IndependentOutputs, read_json, write_json
 from bayesmpc.case_studies.wwtp.case_study import UNITS, nominal_step, plant_step
 from bayesmpc.case_studies.wwtp.data import load_dataset
 from bayesmpc.case_studies.wwtp.plant import WWTPSettings, contois_plant
@@ -81,9 +82,8 @@ from bayesmpc.case_studies.wwtp.train import (
     make_regressor,
     training_arrays,
 )
-from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.errors import ArtifactError, ConfigError, MissingInputError
-from bayesmpc.io import atomic_write_text, read_json, write_json
+from bayesmpc.io import atomic_write_text
 from bayesmpc.learning.metrics import (
     calibration_curve,
     gaussian_nll,
@@ -91,7 +91,6 @@ from bayesmpc.learning.metrics import (
     miscalibration_area,
     rmse,
 )
-from bayesmpc.learning.multi_output import IndependentOutputs
 from bayesmpc.learning.registry import known_kinds
 from bayesmpc.learning.scaling import Standardizer
 from bayesmpc.learning.support import support_from_training

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from bayesmpc import System
 from bayesmpc.settings import Settings, setting
-from bayesmpc.systems.base import System
 from bayesmpc.validation import check_nonnegative, check_positive
 
 STATES = ("X", "S")

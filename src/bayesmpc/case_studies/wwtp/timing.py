@@ -63,14 +63,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bayesmpc.io import read_json, to_jsonable, write_json
+from bayesmpc import read_json, write_json
+from bayesmpc.io import to_jsonable
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice, check_int, check_probability
 
 if TYPE_CHECKING:
+    from bayesmpc import MPC, IndependentOutputs
     from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
-    from bayesmpc.control.mpc import MPC
-    from bayesmpc.learning.multi_output import IndependentOutputs
 
 TIMING_FILE = "timing.json"
 FIGURE_STEM = "figures/timing"
@@ -174,9 +174,8 @@ def _fit_bundle(
     ``signal_variance`` (standardized units) to keep fixed; the GP is then only
     conditioned on the data. Without them they maximize the marginal likelihood.
     """
+    from bayesmpc import ExactGP, IndependentOutputs
     from bayesmpc.case_studies.wwtp.train import OUTPUTS, make_regressor
-    from bayesmpc.learning.gp import ExactGP
-    from bayesmpc.learning.multi_output import IndependentOutputs
 
     s = config.training
     models = []
@@ -278,7 +277,7 @@ def model_for_task(
     task: Mapping[str, Any], config: CaseStudyConfig
 ) -> tuple[IndependentOutputs, dict]:
     """The task's model bundle (fitted or loaded) and the start of its study entry."""
-    from bayesmpc.learning.multi_output import IndependentOutputs
+    from bayesmpc import IndependentOutputs
 
     kind = KIND_OF[task["group"]]
     if task.get("model_dir"):

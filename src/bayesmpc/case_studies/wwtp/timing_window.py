@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from bayesmpc import MPC
     from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
-    from bayesmpc.control.mpc import MPC
 
 
 def window_start(config: CaseStudyConfig) -> int:

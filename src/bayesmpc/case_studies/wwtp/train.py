@@ -11,15 +11,14 @@ from typing import Any, Self
 
 import numpy as np
 
+from bayesmpc import GPSettings, IndependentOutputs, PBPSettings, SparseGPSettings, write_json
 from bayesmpc.case_studies.wwtp.data import load_dataset
 from bayesmpc.errors import ConfigError
-from bayesmpc.io import write_json
 from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.bundles import ModelFiles
 from bayesmpc.learning.bundles import load_models as load_bundles
-from bayesmpc.learning.multi_output import IndependentOutputs
 from bayesmpc.learning.registry import build_regressor, known_kinds
-from bayesmpc.learning.settings import GPSettings, ModelSettings, PBPSettings, SparseGPSettings
+from bayesmpc.learning.settings import ModelSettings
 from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice, check_int, check_positive
