@@ -151,6 +151,7 @@ class MPC:
         self.ocp = ocp
         self.disturbance = disturbance
         self.dt = check_positive("dt", dt)
+        self._node_times = self.dt * ocp.node_offsets  # from now to x_0 … x_N, time units
         self.solver_name = solver
         self.jit = jit
         self.passes = check_int("passes", passes, minimum=1)
@@ -336,7 +337,7 @@ class MPC:
         if self.disturbance is None:
             return np.tile(p, (N, 1)), None
         self.disturbance.observe(t, p)
-        fc = self.disturbance.forecast(t + self.dt * self.ocp.node_offsets[:-1])
+        fc = self.disturbance.forecast(t + self._node_times[:-1])
         mean = np.asarray(fc.mean, dtype=float).reshape(N, self.ocp.np)
         if not np.all(np.isfinite(mean)):
             raise FloatingPointError(f"disturbance forecast is not finite at t = {t}")
@@ -429,7 +430,7 @@ class MPC:
         lay, ocp = self.layout, self.ocp
         lbg, ubg = self._lbg, self._ubg  # dynamics: equality 0
         if ocp.ns:
-            times = t + self.dt * ocp.node_offsets
+            times = t + self._node_times
             if self.soft_bounds is None:
                 lo = np.full((ocp.horizon + 1, ocp.ns), -np.inf)
                 hi = np.full((ocp.horizon + 1, ocp.ns), np.inf)
