@@ -165,3 +165,25 @@ def test_first_guess_is_the_models_rollout_over_the_stages() -> None:
     # x⁺ = 0.5 x + 0.5: 4 → 2.5 → (1.75 → 1.375) → (1.1875 → 1.09375)
     assert w0[mpc.layout.x.ravel()].tolist() == pytest.approx([4.0, 2.5, 1.375, 1.09375])
     assert w0[mpc.layout.u.ravel()].tolist() == pytest.approx([0.5] * 3)
+
+
+def test_joined_plan_terms_equal_each_segments_terms() -> None:
+    """One compiled call per step gives what each multiplicity's mapped terms give."""
+    z = ca.SX.sym("z")
+    learned = ca.Function("d", [z], [0.01 * z**2, 1e-3 + 1e-3 * z**2], ["x"], ["mean", "var"])
+    model = HybridModel(_linear(0.9), learned, np.eye(1), np.array([0.01]), state_features(1, 1))
+    steps = coarse_grid(5, coarse=3, factor=4)
+    ocp = TrackingOCP(
+        step=model.mean_step(), horizon=8, stage_steps=steps, soft_states=(0,),
+        propagation=model.propagation(), chance_probability=[0.9], **WEIGHTS,
+    )  # fmt: skip
+    mpc = MPC(ocp, dt=1.0, x_ref=[1.0], u_ref=[0.2])
+    rng = np.random.default_rng(0)
+    X, U, P = (rng.random((1, 8)) for _ in range(3))
+    joined = mpc._terms_fn(X, U, P)
+    per_segment = [
+        ocp.stage_models(m)[1].plan_terms(b - a)(X[:, a:b], U[:, a:b], P[:, a:b])
+        for m, a, b in segments(np.array(steps))
+    ]
+    for i, out in enumerate(joined):
+        np.testing.assert_allclose(out, np.hstack([seg[i] for seg in per_segment]), rtol=1e-12)

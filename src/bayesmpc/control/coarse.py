@@ -127,3 +127,19 @@ def coarsened(model: M, m: int) -> M:
         mismatch=scaled_mismatch(model.mismatch, m),  # type: ignore[attr-defined]
         sigma_w=m * np.asarray(model.sigma_w, dtype=float),  # type: ignore[attr-defined]
     )
+
+
+def join_stagewise(parts: list[tuple[int, int, ca.Function]]) -> ca.Function:
+    """One function of whole-horizon columns from per-segment mapped functions.
+
+    ``parts`` are ``(start, stop, fn)`` covering stages ``0 … N−1`` in order, each ``fn``
+    mapping the columns ``start:stop`` of every input to the same columns of every
+    output (e.g. :meth:`CovariancePropagation.plan_terms` of each multiplicity). The
+    result is a single call per step (MX, so compiled parts stay calls).
+    """
+    first = parts[0][2]
+    horizon = parts[-1][1]
+    args = [ca.MX.sym(first.name_in(i), first.size1_in(i), horizon) for i in range(first.n_in())]
+    outs = [fn.call([a[:, start:stop] for a in args]) for start, stop, fn in parts]
+    joined = [ca.horzcat(*[o[i] for o in outs]) for i in range(first.n_out())]
+    return ca.Function("plan_terms_joined", args, joined)

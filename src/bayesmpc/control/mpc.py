@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from bayesmpc.control.coarse import segments
+from bayesmpc.control.coarse import join_stagewise, segments
+from bayesmpc.control.compile import BufferedFunction
 from bayesmpc.control.ocp import TrackingOCP, transcribe
 from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
@@ -358,16 +359,10 @@ class MPC:
         for m, start, stop in segments(ocp.steps):
             _, prop, lin = ocp.stage_models(m)
             prop = prop if prop is not None else lin.propagation()
-            parts.append((slice(start, stop), prop.plan_terms(stop - start, jit=self.jit)))
+            parts.append((start, stop, prop.plan_terms(stop - start, jit=self.jit)))
         if len(parts) == 1:
-            return parts[0][1]
-
-        def terms(X: np.ndarray, U: np.ndarray, P: np.ndarray) -> list[np.ndarray]:
-            """Each segment's mapped terms on its columns, joined stage by stage."""
-            outs = [fn(X[:, k], U[:, k], P[:, k]) for k, fn in parts]
-            return [np.hstack([np.asarray(o[i]) for o in outs]) for i in range(len(outs[0]))]
-
-        return terms
+            return parts[0][2]
+        return BufferedFunction(join_stagewise([(a, b, fn.function) for a, b, fn in parts]))
 
     def _plan_terms(self, w0: np.ndarray, stage_p: np.ndarray) -> tuple[np.ndarray, ...] | None:
         """Learned mean, Jacobian, variance and closed-loop Jacobians along the initial guess.
