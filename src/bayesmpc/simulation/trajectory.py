@@ -86,6 +86,33 @@ class Trajectory:
         """Number of failed solves."""
         return int(np.sum(~self.success.astype(bool)))
 
+    def residuals(self, step: Any) -> np.ndarray:
+        """What a model ``step`` missed: ``x_{k+1} - step(x_k, u_k, p_k)`` per step, (n, nx).
+
+        ``step`` is a discrete model ``(x, u, p) -> x_next`` (a CasADi ``Function``,
+        e.g. from :func:`discretize`) in the trajectory's units. These are the labels a
+        mismatch model learns from closed-loop data (:class:`HybridModel`).
+
+        Example: with a model that predicts no change, the residuals are the increments.
+
+        >>> import casadi as ca
+        >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
+        >>> hold = ca.Function("hold", [x, u, p], [x])
+        >>> traj = Trajectory(
+        ...     t=np.array([0.0, 1.0, 2.0]), x=np.array([[1.0], [1.1], [1.15]]),
+        ...     u=np.array([[0.6], [0.6]]), p=np.zeros((2, 0)), solve_time_s=np.full(2, 1e-3),
+        ...     success=np.ones(2, bool), iterations=np.full(2, 4), slack_max=np.zeros(2),
+        ...     state_names=("h",), input_names=("q",), param_names=(),
+        ... )
+        >>> traj.residuals(hold).round(3).tolist()
+        [[0.1], [0.05]]
+        """
+        n = self.n_steps
+        if n == 0:
+            return np.zeros((0, self.x.shape[1]))
+        predicted = np.array(step.map(n)(self.x[:-1].T, self.u.T, self.p.reshape(n, -1).T))
+        return self.x[1:] - predicted.T.reshape(n, -1)
+
     def to_pandas(self):
         """One row per time point; inputs, parameters and statistics are NaN on the last row."""
         import pandas as pd

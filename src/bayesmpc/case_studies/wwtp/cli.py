@@ -22,6 +22,7 @@ from pathlib import Path
 
 from bayesmpc import __version__
 from bayesmpc.case_studies.wwtp.calibration import CLI_HELP as CALIBRATE_HELP
+from bayesmpc.case_studies.wwtp.refine import CLI_HELP as REFINE_HELP
 from bayesmpc.errors import (
     EXIT_COMPUTATION,
     EXIT_FILESYSTEM,
@@ -310,6 +311,14 @@ def _cmd_campaign(args: argparse.Namespace) -> int:
         return int(cli_main(args) or 0)
 
 
+def _cmd_refine(args: argparse.Namespace) -> int:
+    from bayesmpc.case_studies.wwtp.refine import REFINE_DIR, cli_main
+    from bayesmpc.rundir import run_lock
+
+    with run_lock(args.out, "refine", subdirs=(REFINE_DIR, *args.model)):
+        return int(cli_main(args) or 0)
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from bayesmpc.case_studies.wwtp.config import load_config
     from bayesmpc.case_studies.wwtp.reproduce import reproduce
@@ -500,6 +509,31 @@ def build_parser() -> argparse.ArgumentParser:
         type=_existing_file,
         default=None,
         help="TOML file overriding the defaults ([calibration] sets seed, runs, grid, ...)",
+    )
+
+    p = add("refine", _cmd_refine, REFINE_HELP)
+    p.add_argument(
+        "--run",
+        type=_existing_dir,
+        required=True,
+        help="run directory with the data set and the trained models to refine (only read)",
+    )
+    p.add_argument(
+        "--out", type=_out_dir, required=True, help="new run directory for the refined models"
+    )
+    p.add_argument(
+        "--model",
+        type=_name_list(lambda: MODEL_KINDS, "model"),
+        default=("gp", "bnn"),
+        help="model kinds to refine, each by its own smpc-<kind> (default gp,bnn)",
+    )
+    _add_cluster_arguments(p)
+    p.add_argument(
+        "--config",
+        type=_existing_file,
+        default=None,
+        help="TOML file overriding the defaults ([refine] rounds, runs, seed; [closed_loop] "
+        "the controller design of the loops; [training] the refits)",
     )
 
     p = add(

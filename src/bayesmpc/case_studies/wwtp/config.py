@@ -9,6 +9,7 @@ from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
 from bayesmpc.case_studies.wwtp.data import DataSettings
 from bayesmpc.case_studies.wwtp.evaluate import EvaluationSettings
 from bayesmpc.case_studies.wwtp.plant import WWTPSettings
+from bayesmpc.case_studies.wwtp.refine import RefineSettings
 from bayesmpc.case_studies.wwtp.timing import TimingSettings
 from bayesmpc.case_studies.wwtp.train import TrainingSettings
 from bayesmpc.settings import Settings, setting
@@ -28,6 +29,9 @@ class CaseStudyConfig(Settings):
     timing: TimingSettings = setting(TimingSettings(), "computation-time study (spec section 8)")
     calibration: CalibrationSettings = setting(
         CalibrationSettings(), "back-off calibration by campaigns (bayesmpc calibrate)"
+    )
+    refine: RefineSettings = setting(
+        RefineSettings(), "closed-loop data aggregation of the learned models (bayesmpc refine)"
     )
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from bayesmpc import __version__, read_json, simulate, write_json
+from bayesmpc import Trajectory, __version__, read_json, simulate, write_json
 from bayesmpc.case_studies.wwtp.case_study import NAMES, nominal_mpc, nominal_step, plant_step
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings
 from bayesmpc.control.solvers import SOLVERS
@@ -53,6 +53,28 @@ def run_realization(wwtp: WWTPSettings, seed: int, run: int) -> dict[str, Any]:
     return {"x_ref": x_ref, "influent": influent, "noise_seed": [seed, run, 1]}
 
 
+def transitions(traj: Trajectory, nominal: Any, run: int) -> pd.DataFrame:
+    """One row per step of ``traj``: state, input, S_f, next state and the residual of the
+    ``nominal`` step (the labels ``d_X``, ``d_S``, mg/L); the :data:`COLUMNS` but ``split``."""
+    x, u, p, x_next = traj.x[:-1], traj.u, traj.p.reshape(traj.n_steps, -1), traj.x[1:]
+    d = traj.residuals(nominal)
+    return pd.DataFrame(
+        {
+            "run": run,
+            "k": np.arange(traj.n_steps),
+            "t": traj.t[:-1],
+            "X": x[:, 0],
+            "S": x[:, 1],
+            "F": u[:, 0],
+            "Sf": p[:, 0],
+            "X_next": x_next[:, 0],
+            "S_next": x_next[:, 1],
+            "d_X": d[:, 0],
+            "d_S": d[:, 1],
+        }
+    )
+
+
 def generate_dataset(
     wwtp: WWTPSettings, data: DataSettings, seed: int, progress: bool = True
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
@@ -82,27 +104,7 @@ def generate_dataset(
         )
         solve_ms.append(traj.solve_time_s * 1e3)
         failures += traj.failures
-        x, u, p = traj.x[:-1], traj.u, traj.p
-        x_next = traj.x[1:]
-        f_pred = np.array(f.map(steps)(x.T, u.T, p.T)).T
-        d = x_next - f_pred
-        frames.append(
-            pd.DataFrame(
-                {
-                    "run": run,
-                    "k": np.arange(steps),
-                    "t": traj.t[:-1],
-                    "X": x[:, 0],
-                    "S": x[:, 1],
-                    "F": u[:, 0],
-                    "Sf": p[:, 0],
-                    "X_next": x_next[:, 0],
-                    "S_next": x_next[:, 1],
-                    "d_X": d[:, 0],
-                    "d_S": d[:, 1],
-                }
-            )
-        )
+        frames.append(transitions(traj, f, run))
     table = pd.concat(frames, ignore_index=True)
     rng = np.random.default_rng([seed, 10_000])
     n_test = round(data.test_fraction * len(table))

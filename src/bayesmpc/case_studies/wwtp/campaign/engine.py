@@ -37,13 +37,13 @@ def _closed_loop_settings(config: CaseStudyConfig) -> Any:
     return ClosedLoopSettings()
 
 
-def closed_loop_episode(
+def _episode(
     name: str, models: dict[str, Any], config_dict: dict[str, Any], seed: int, run: int
-) -> dict[str, Any]:
-    """The default episode: one closed loop of ``name`` from ``closed_loop``.
+) -> tuple[CaseStudyConfig, Any, dict[str, Any]]:
+    """One closed loop of ``name``: (configuration, trajectory or ``None``, summary).
 
-    Adds ``X_near_edge`` (biomass X at t = k dt, mg/L, k = 0..n) and ``dt_d`` (d) to
-    the episode summary for the campaign figure.
+    The summary gets ``X_near_edge`` (biomass X at t = k dt, mg/L, k = 0..n) and
+    ``dt_d`` (d) for the campaign figure.
     """
     from bayesmpc.case_studies.wwtp import closed_loop
 
@@ -61,6 +61,31 @@ def closed_loop_episode(
     if traj is not None and "X_near_edge" not in summary:
         summary["X_near_edge"] = np.asarray(traj.x)[:, 0].tolist()
     summary.setdefault("dt_d", float(config.wwtp.dt))
+    return config, traj, summary
+
+
+def closed_loop_episode(
+    name: str, models: dict[str, Any], config_dict: dict[str, Any], seed: int, run: int
+) -> dict[str, Any]:
+    """The default episode: one closed loop of ``name`` from ``closed_loop``; its summary
+    with ``X_near_edge`` (biomass X at t = k dt, mg/L) and ``dt_d`` (d) for the figure."""
+    return _episode(name, models, config_dict, seed, run)[2]
+
+
+def transitions_episode(
+    name: str, models: dict[str, Any], config_dict: dict[str, Any], seed: int, run: int
+) -> dict[str, Any]:
+    """:func:`closed_loop_episode` plus the loop's ``transitions`` (column -> values).
+
+    The columns are those of the training data set (``data.COLUMNS`` but ``split``):
+    the labels are the residuals of the nominal model along the loop, so the rows can
+    be added to the training data (``bayesmpc refine``).
+    """
+    from bayesmpc.case_studies.wwtp.case_study import nominal_step
+    from bayesmpc.case_studies.wwtp.data import transitions
+
+    config, traj, summary = _episode(name, models, config_dict, seed, run)
+    summary["transitions"] = transitions(traj, nominal_step(config.wwtp), run).to_dict("list")
     return summary
 
 

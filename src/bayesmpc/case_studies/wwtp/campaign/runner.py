@@ -158,7 +158,10 @@ def _plan(
     episode_fn: EpisodeFn | None,
     name: str = CAMPAIGN_DIR,
 ) -> _Plan:
+    from bayesmpc.case_studies.wwtp.refine import check_not_learning_seed
+
     run_dir = _validate(run_dir, runs, workers, seed, scheduler)
+    check_not_learning_seed(run_dir, seed, "seed")
     check_campaign_name(name)
     config = config if config is not None else CaseStudyConfig()
     if not isinstance(config, CaseStudyConfig):
@@ -207,9 +210,13 @@ def run_campaign(
     must be importable on the workers. ``name`` (default ``campaign``) names the summary
     ``run_dir/<name>.json`` and the folder ``run_dir/<name>/`` of the runs file and the
     figure. ``extra`` entries are added to the summary (e.g. the calibration used).
-    Returns the summary written.
-    Raises :class:`CampaignIncompleteError` if some runs failed (the others are recorded).
+    Returns the summary written; it records the learning seeds of refined models.
+    Raises ``ValueError`` if ``seed`` is a learning seed of the models (``RUN/refine.json``,
+    ``bayesmpc refine``) and :class:`CampaignIncompleteError` if some runs failed (the
+    others are recorded).
     """
+    from bayesmpc.case_studies.wwtp.refine import learning_seeds
+
     plan = _plan(run_dir, runs, controllers, seed, workers, scheduler, config, episode_fn, name)
     mc = run_monte_carlo(
         campaign_task,
@@ -250,6 +257,7 @@ def run_campaign(
         "episode": callable_name(plan.episode_fn),
         "fingerprint": plan.fingerprint,
         "models": plan.payload.kind_digests,
+        "learning_seeds": list(learning_seeds(plan.run_dir)),
         "runs_file": f"{plan.name}/{RUNS_FILE}",
         "results": {
             c: summarize_controller(
