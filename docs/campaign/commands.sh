@@ -68,3 +68,16 @@ for cfg in docs/campaign/exact-penalty/coarse/*.toml; do
     --controllers smpc-gp,smpc-bnn --config "$cfg"
   python benchmarks/export_campaign.py --run "$RUN" --name "exact-penalty/coarse/$name" --out "docs/campaign/data/exact-penalty-coarse-$name"
 done
+
+# 9. closed-loop data aggregation for the 8-day design (bayesmpc refine; learning seeds
+#    500 and 501): the refined models in "$RUN-refined", their campaigns on the hard seed 3
+#    (50 runs) and on the evaluation seed 2 (200 runs), gamma = 1 (nothing calibrated)
+REFINED="$RUN-refined"
+bayesmpc refine --run "$RUN" --out "$REFINED" --model gp,bnn --config docs/campaign/refine/coarse-8d.toml --quiet
+cp "$REFINED/refine.json" docs/campaign/data/refine.json
+bayesmpc campaign --run "$REFINED" --runs 50 --seed 3 --quiet --no-calibration --name refined/ablation \
+  --controllers smpc-gp,smpc-bnn --config docs/campaign/refine/coarse-8d.toml
+python benchmarks/export_campaign.py --run "$REFINED" --name refined/ablation --out docs/campaign/data/refined-ablation
+bayesmpc campaign --run "$REFINED" --runs 200 --seed 2 --quiet --no-calibration --name refined/evaluation \
+  --controllers smpc-gp,smpc-bnn,hybrid-gp --config docs/campaign/refine/coarse-8d.toml
+python benchmarks/export_campaign.py --run "$REFINED" --name refined/evaluation --out docs/campaign/data/refined-evaluation
