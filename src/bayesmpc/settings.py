@@ -13,7 +13,7 @@ import tomllib
 import typing
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 import tomli_w
 
@@ -86,6 +86,10 @@ def setting(default: Any, doc: str) -> Any:
 class Settings:
     """Base of all settings classes: validation on construction and dict/TOML round trip."""
 
+    moved_keys: ClassVar[Mapping[str, str]] = {}
+    """Keys of earlier versions of this section and where each one went (a subclass sets
+    them): loading one is a ``ConfigError`` that names its new place."""
+
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
@@ -118,13 +122,19 @@ class Settings:
 
         Types are strict (a boolean must be ``true``/``false``, a list a list, a number
         a number) and every error is a ``ConfigError`` naming ``where`` (e.g. the file),
-        the section and the key.
+        the section and the key; a key of :attr:`moved_keys` is refused with its new place.
         """
         data = {} if data is None else data
         section = where or cls.__name__
         if not isinstance(data, dict):
             raise ConfigError(
                 f"{section}: expected a table of settings, got {type(data).__name__} {data!r}"
+            )
+        moved = sorted(set(data) & set(cls.moved_keys))
+        if moved:
+            raise ConfigError(
+                f"{section}: settings moved since an earlier version: "
+                + "; ".join(f"{k} is now {cls.moved_keys[k]}" for k in moved)
             )
         hints = typing.get_type_hints(cls)
         names = {f.name for f in dataclasses.fields(cls)}

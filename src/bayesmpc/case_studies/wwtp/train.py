@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, ClassVar
 
 import numpy as np
 
 from bayesmpc import GPSettings, IndependentOutputs, PBPSettings, SparseGPSettings, write_json
 from bayesmpc.case_studies.wwtp.data import load_dataset
-from bayesmpc.errors import ConfigError
 from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.bundles import ModelFiles
 from bayesmpc.learning.bundles import load_models as load_bundles
@@ -51,6 +50,8 @@ class TrainingSettings(Settings):
     """Settings of the learned mismatch models (spec sections 5 and 6): one section per
     model kind, and the seed and data support they share."""
 
+    moved_keys: ClassVar[Mapping[str, str]] = MOVED_KEYS
+
     gp: GPSettings = setting(
         GPSettings(noise_variance=(0.1, 0.01), subset_threshold=0.2),
         "exact GP per output (X, S) on the distance-thinned training subset",
@@ -79,19 +80,6 @@ class TrainingSettings(Settings):
                 self.model(kind).check_outputs(len(OUTPUTS))
             except ValueError as exc:
                 raise ValueError(f"{section}.{exc}") from exc
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any] | None = None, where: str = "") -> Self:
-        """As ``Settings.from_dict``; a flat key of an older configuration is an error
-        that says where it moved."""
-        moved = sorted(set(data or {}) & set(MOVED_KEYS)) if isinstance(data, dict) else []
-        if moved:
-            section = where or cls.__name__
-            raise ConfigError(
-                f"{section}: the flat model settings moved into one section per model: "
-                + "; ".join(f"{k} is now {MOVED_KEYS[k]}" for k in moved)
-            )
-        return super().from_dict(data, where)
 
     def model(self, kind: str) -> ModelSettings:
         """The settings section of model ``kind`` (``"gp"``, ``"sparse-gp"``, ``"bnn"``)."""
