@@ -48,6 +48,8 @@ _EXPORTS: dict[str, str] = {
     "coarse_grid": "bayesmpc.control.coarse",
     "repeat_step": "bayesmpc.control.coarse",
     "MPC": "bayesmpc.control.mpc",
+    "MPCSettings": "bayesmpc.control.settings",
+    "SolverSettings": "bayesmpc.control.settings",
     "lqr_gain": "bayesmpc.control.feedback",
     "linearize": "bayesmpc.control.feedback",
     # simulation and evaluation

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,6 +22,9 @@ from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
 from bayesmpc.disturbances.base import DisturbanceModel
 from bayesmpc.validation import as_finite_array, check_int, check_positive
+
+if TYPE_CHECKING:
+    from bayesmpc.control.settings import MPCSettings
 
 BoundsFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """Map times (d) of the horizon's stages to (lower, upper) bounds of the soft states."""
@@ -183,6 +186,54 @@ class MPC:
         self._vech_diag = np.array([idx.index((i, i)) for i in range(ocp.nx)], dtype=int)
         self._vech_soft = self._vech_diag[list(ocp.soft_states)]
         self._input_spread = self._input_spread_weights()
+
+    @classmethod
+    def from_settings(
+        cls,
+        ocp: TrackingOCP,
+        settings: MPCSettings,
+        dt: float,
+        x_ref: np.ndarray,
+        u_ref: np.ndarray,
+        **kwargs: Any,
+    ) -> MPC:
+        """The MPC of ``ocp`` solved as ``settings.solver`` says (name, IPOPT's
+        ``max_iter``, ``tol`` and ``hessian``, ``jit``, ``passes``).
+
+        ``ocp`` is usually ``TrackingOCP.from_settings(step, settings, ...)``; the other
+        keyword arguments (``soft_bounds``, ``u_init``, ``sigma0``, ``disturbance``,
+        ``solver_options``) are those of the constructor.
+
+        Example
+        -------
+        >>> import casadi as ca
+        >>> import numpy as np
+        >>> from bayesmpc import MPC, MPCSettings, SolverSettings, TrackingOCP
+        >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p")
+        >>> step = ca.Function("f", [x, u, p], [0.9 * x + 0.5 * u + p])
+        >>> s = MPCSettings(horizon=10, Q=(1.0,), Qt=(10.0,), R=(0.1,), u_lb=(-1.0,),
+        ...                 u_ub=(1.0,), solver=SolverSettings(name="rti"))
+        >>> mpc = MPC.from_settings(TrackingOCP.from_settings(step, s), s, 1.0, [1.0], [0.2])
+        >>> mpc.solver_name, round(float(mpc.make_step(np.array([0.0]), np.array([0.0]))[0]), 3)
+        ('rti', 1.0)
+        """
+        for key in ("solver", "max_iter", "tol", "hessian", "jit", "passes"):
+            if key in kwargs:
+                raise TypeError(f"{key} comes from settings.solver; do not pass it as well")
+        sol = settings.solver
+        return cls(
+            ocp,
+            dt,
+            x_ref,
+            u_ref,
+            solver=sol.name,
+            max_iter=sol.max_iter,
+            tol=sol.tol,
+            hessian=sol.hessian,
+            jit=sol.jit,
+            passes=sol.passes,
+            **kwargs,
+        )
 
     # -- setup --------------------------------------------------------------------
     def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:

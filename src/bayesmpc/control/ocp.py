@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
@@ -23,6 +24,9 @@ from bayesmpc.control.coarse import check_stage_steps, coarsened, repeat_step
 from bayesmpc.control.hybrid import HybridModel
 from bayesmpc.control.propagation import CovariancePropagation, sym_from_vech
 from bayesmpc.validation import check_int, check_nonnegative
+
+if TYPE_CHECKING:
+    from bayesmpc.control.settings import MPCSettings
 
 
 @functools.lru_cache(maxsize=64)
@@ -172,6 +176,56 @@ class TrackingOCP:
             raise ValueError(
                 f"unknown tightening {self.tightening!r}; expected one of {', '.join(TIGHTENINGS)}"
             )
+
+    @classmethod
+    def from_settings(
+        cls,
+        step: ca.Function,
+        settings: MPCSettings,
+        *,
+        hybrid: HybridModel | None = None,
+        propagation: CovariancePropagation | None = None,
+        soft_states: tuple[int, ...] = (),
+    ) -> TrackingOCP:
+        """The OCP of :class:`~bayesmpc.MPCSettings` ``settings`` for the model ``step``.
+
+        ``hybrid`` is the hybrid model behind ``step``: with ``settings.learned_mean ==
+        "linearized"`` the NLP linearizes its learned mean along the last plan (with
+        ``"exact"``, ``step`` inlines it). ``propagation`` makes the soft states'
+        bounds chance constraints of probability ``settings.probability`` each (the
+        stochastic MPC). The per-state and per-input fields must have the sizes of
+        ``step`` (``ValueError`` naming the field otherwise).
+
+        Example
+        -------
+        >>> import casadi as ca
+        >>> from bayesmpc import MPCSettings, TrackingOCP
+        >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p")
+        >>> step = ca.Function("f", [x, u, p], [0.9 * x + 0.5 * u + p])
+        >>> s = MPCSettings(horizon=10, Q=(1.0,), Qt=(10.0,), R=(0.1,), u_lb=(-1.0,), u_ub=(1.0,))
+        >>> ocp = TrackingOCP.from_settings(step, s, soft_states=(0,))
+        >>> ocp.horizon, ocp.Qt.tolist(), ocp.Rc.tolist(), ocp.x_ub.tolist()
+        (10, [10.0], [0.0], [inf])
+        """
+        linear = settings.learned_mean == "linearized"
+        chance = [settings.probability] * len(soft_states) if propagation is not None else []
+        return cls(
+            step=step,
+            horizon=settings.horizon,
+            **settings.state_vectors(step.size1_in(0)),
+            **settings.input_vectors(step.size1_in(1)),
+            soft_states=tuple(soft_states),
+            soft_penalty=settings.soft_penalty,
+            soft_quadratic=settings.soft_quadratic,
+            propagation=propagation,
+            chance_probability=np.array(chance, dtype=float),
+            edge_allocation=settings.edge_allocation,
+            backoff_multiplier=settings.backoff_multiplier,
+            cost_trace=settings.cost_trace,
+            tightening=settings.tightening,
+            linearized=hybrid if linear else None,
+            stage_steps=settings.stage_steps,
+        )
 
     def quantile(
         self, two_sided: np.ndarray | bool, probability: np.ndarray | None = None
