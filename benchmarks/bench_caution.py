@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bayesmpc.case_studies.wwtp.case_study import MPC_SETTINGS
 from bayesmpc.case_studies.wwtp.closed_loop import (
     ClosedLoopSettings,
     build_controller,
@@ -55,7 +56,8 @@ def stage_cost(wwtp, traj, mask: np.ndarray) -> float:
     ex = traj.x[1:] - np.array(wwtp.x_ref)
     eu = traj.u - np.array(wwtp.u_ref)
     du = np.diff(np.vstack([np.array(wwtp.u_ref)[None, :], traj.u]), axis=0)
-    terms = ex**2 * np.array(wwtp.Q) + eu**2 * np.array(wwtp.R) + du**2 * np.array(wwtp.Rc)
+    m = MPC_SETTINGS
+    terms = ex**2 * np.array(m.Q) + eu**2 * np.array(m.R) + du**2 * np.array(m.Rc)
     return float(np.sum(terms[mask]))
 
 
@@ -120,7 +122,7 @@ def main() -> None:
         wwtp_in, x_ref=tuple(float(v) for v in x_out), u_ref=(float(args.F_out),)
     )
     print(f"out-of-data reference: x_ref = {x_out.round(3).tolist()}, u_ref = {args.F_out}")
-    terms = learned_terms_cost(wwtp_in, models, ClosedLoopSettings().horizon)
+    terms = learned_terms_cost(wwtp_in, models, MPC_SETTINGS.horizon)
     references = {"in": wwtp_in, "out": wwtp_out}
     rows = []
     for ref, wwtp in references.items():
@@ -129,7 +131,7 @@ def main() -> None:
             for caution in (False, True) if name.startswith("smpc-") else (False,):
                 cl = ClosedLoopSettings(days=args.days, caution=caution)
                 tic = time.perf_counter()
-                controller = build_controller(name, models, wwtp, cl)
+                controller = build_controller(name, models, wwtp, MPC_SETTINGS, cl)
                 build_s = time.perf_counter() - tic
                 per_run, step_ms, deficit, band_cost = [], [], [], []
                 kind = name.split("-", 1)[1] if "-" in name else None
@@ -186,8 +188,8 @@ def main() -> None:
             "runs": args.runs,
             "seed": args.seed,
             "F_out": args.F_out,
-            "horizon": ClosedLoopSettings().horizon,
-            "probability": ClosedLoopSettings().probability,
+            "horizon": MPC_SETTINGS.horizon,
+            "probability": MPC_SETTINGS.probability,
             "learned_terms": terms,
             "rows": rows,
         },

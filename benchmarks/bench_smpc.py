@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bayesmpc import MPCSettings
+from bayesmpc.case_studies.wwtp.case_study import MPC_SETTINGS
 from bayesmpc.case_studies.wwtp.closed_loop import (
     ClosedLoopSettings,
     build_controller,
@@ -41,6 +43,11 @@ from bayesmpc.io import write_json
 from bayesmpc.learning.multi_output import IndependentOutputs
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def case_mpc(**solver) -> MPCSettings:
+    """The case study's MPC with some of its solver settings changed (``name``, ``jit``)."""
+    return MPC_SETTINGS.replace(solver=MPC_SETTINGS.solver.replace(**solver))
 
 
 def exact_gp_of_size(run: Path, n: int, seed: int = 0) -> IndependentOutputs:
@@ -132,9 +139,10 @@ def rti_suite(
     for name in ("smpc-gp", "smpc-bnn"):
         ref_cost: dict[int, float] = {}
         for solver in solvers:
-            cl = ClosedLoopSettings(days=days, solver=solver)
+            cl = ClosedLoopSettings(days=days)
+            mpc = case_mpc(name=solver)
             tic = time.perf_counter()
-            controller = build_controller(name, models, wwtp, cl)
+            controller = build_controller(name, models, wwtp, mpc, cl)
             build_s = time.perf_counter() - tic
             fallbacks: list[bool] = []
             iters: list[int] = []
@@ -180,7 +188,7 @@ def rti_suite(
             row = {
                 "controller": name,
                 "solver": solver,
-                "jit": cl.jit,
+                "jit": mpc.solver.jit,
                 "runs": runs,
                 "steps": int(ms_all.size),
                 "build_s": build_s,
@@ -210,9 +218,8 @@ def rti_suite(
                 flush=True,
             )
             if profile and (solver in ("ipopt", "rti") or solver == solvers[1]) and runs == 1:
-                cl1 = ClosedLoopSettings(days=days, solver=solver)
                 profiles[f"{name}/{solver}"] = _profile_step(
-                    build_controller(name, models, wwtp, cl1), name, wwtp, cl1
+                    build_controller(name, models, wwtp, mpc, cl), name, wwtp, cl
                 )
                 print(
                     "  profile (ms per step):",
@@ -224,7 +231,7 @@ def rti_suite(
         {
             "machine": platform.machine(),
             "days": days,
-            "horizon": 32,
+            "horizon": MPC_SETTINGS.horizon,
             "runs": runs,
             "load_average_1min_at_end": os.getloadavg()[0],
             "rows": rows,
@@ -278,9 +285,11 @@ def formulations_suite(run: Path, days: float) -> None:
     ]
     rows = []
     for name, label, mdl, opts in cases:
-        cl = ClosedLoopSettings(days=days, **opts)
+        cl = ClosedLoopSettings(days=days)
+        ocp_opts = {k: v for k, v in opts.items() if k != "jit"}
+        mpc = case_mpc(jit=opts["jit"]).replace(**ocp_opts)
         tic = time.perf_counter()
-        controller = build_controller(name, mdl, wwtp, cl)
+        controller = build_controller(name, mdl, wwtp, mpc, cl)
         build_s = time.perf_counter() - tic
         _, s = run_episode(controller, name, wwtp, cl, seed=0, run=0)
         kind = name.split("-", 1)[1]
@@ -325,7 +334,12 @@ def formulations_suite(run: Path, days: float) -> None:
     )
     write_json(
         RESULTS / "smpc.json",
-        {"machine": platform.machine(), "rows": rows, "days": days, "horizon": 32},
+        {
+            "machine": platform.machine(),
+            "rows": rows,
+            "days": days,
+            "horizon": MPC_SETTINGS.horizon,
+        },
     )
 
 

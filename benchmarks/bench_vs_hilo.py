@@ -7,7 +7,7 @@ One run on this machine, the two tools back to back for each GP size n:
   subsets, hyperparameters by maximum marginal likelihood: ``plan_tasks`` and
   ``run_task`` of ``bayesmpc.case_studies.wwtp.timing``), the whole closed loop from start-up
   (400 steps, 50 d), on the default closed-loop settings (real-time iteration, linearized
-  learned mean, JIT) and again with ``closed_loop.solver = "ipopt"``. Each runs once
+  learned mean, JIT) and again with ``mpc.solver.name = "ipopt"``. Each runs once
   before and once after HILO's steps of the same size (``--bayes-reps``), so a change of
   load shows up as a difference between the two.
 - **HILO-MPC 2.1.1**: the peer benchmark ``../shared/peers/hilo/wwtp_hilo.py`` in its own
@@ -359,10 +359,10 @@ def bayes_tasks(data: Path, sizes: tuple[int, ...], seed: int, steps: int):
 
 
 def run_bayes(task: dict[str, Any], config, solver: str) -> dict[str, Any]:
-    """One timed closed loop of the study's task with ``closed_loop.solver = solver``."""
+    """One timed closed loop of the study's task with ``mpc.solver.name = solver``."""
     from bayesmpc.case_studies.wwtp.timing import KIND_OF, model_for_task, timed_closed_loop
 
-    cfg = config.replace(closed_loop=config.closed_loop.replace(solver=solver))
+    cfg = config.replace(mpc=config.mpc.replace(solver=config.mpc.solver.replace(name=solver)))
     bundle, entry = model_for_task(task, cfg)
     kind = KIND_OF[task["group"]]
     entry.update(
@@ -433,7 +433,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--solvers",
         default="rti,ipopt",
-        help="bayesmpc solvers (closed_loop.solver), the first is the default row",
+        help="bayesmpc solvers (mpc.solver.name), the first is the default row",
     )
     p.add_argument("--peer", type=Path, default=DEFAULT_PEER, help="the HILO-MPC peer folder")
     p.add_argument(
@@ -532,8 +532,9 @@ def header(
             "gp_restarts": config.timing.gp_restarts,
             "controller": "smpc-gp",
             "closed_loop": config.closed_loop.to_dict(),
+            "mpc": config.mpc.to_dict(),
             "solvers": list(a.solvers),
-            "solver_rows": "closed_loop with its solver replaced by each of solvers",
+            "solver_rows": "mpc with its solver name replaced by each of solvers",
             "closed_loop_steps": a.bayes_steps,
             "reps_per_solver_and_size": a.bayes_reps,
         },

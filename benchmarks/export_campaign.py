@@ -120,6 +120,8 @@ def main() -> None:
     atomic_write_text(args.out.with_suffix(".csv"), buf.getvalue())
     compact = {k: v for k, v in summary.items() if k != "config"}
     compact["config_closed_loop"] = summary["config"]["closed_loop"]
+    if "mpc" in summary["config"]:  # campaigns before the [mpc] section have it in closed_loop
+        compact["config_mpc"] = summary["config"]["mpc"]
     compact["config_influent"] = summary["config"]["wwtp"]["influent"]
     compact["config_noise_std"] = summary["config"]["wwtp"]["noise_std"]
     write_json(args.out.with_suffix(".json"), compact)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from bayesmpc.case_studies.wwtp.case_study import MPC_SETTINGS
 from bayesmpc.case_studies.wwtp.closed_loop import realization
 from bayesmpc.case_studies.wwtp.plant import WWTPSettings, contois_plant, funnel_bounds
 from bayesmpc.io import write_json
@@ -37,7 +38,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def steady_state_max_biomass_per_sf(wwtp: WWTPSettings) -> float:
     """max over 0 < F ≤ 2 of the Contois steady-state X per unit S_f (X_ss is linear in S_f)."""
     P = wwtp.plant
-    F = np.linspace(1e-3, wwtp.u_ub[0], 4000)
+    F = np.linspace(1e-3, MPC_SETTINGS.u_ub[0], 4000)
     D = F / P.V
     r = (D + P.K_d) / P.mu_max_con
     g = P.Y * D / (D + P.K_d)
@@ -51,17 +52,11 @@ def oracle_step(wwtp: WWTPSettings):
 
 
 def least_violation_planner(wwtp: WWTPSettings, steps: int) -> LeastViolationPlanner:
-    """The least-violation planner over ``steps`` steps of :func:`oracle_step`, biomass band."""
+    """The least-violation planner over ``steps`` steps of :func:`oracle_step`, biomass band
+    (the case study's MPC bounds and scales)."""
+    m = MPC_SETTINGS
     return LeastViolationPlanner(
-        oracle_step(wwtp),
-        steps,
-        0,
-        wwtp.u_lb,
-        wwtp.u_ub,
-        wwtp.x_lb,
-        wwtp.x_ub,
-        wwtp.x_scale,
-        wwtp.u_scale,
+        oracle_step(wwtp), steps, 0, m.u_lb, m.u_ub, m.x_lb, m.x_ub, m.x_scale, m.u_scale
     )
 
 

@@ -31,7 +31,7 @@ Z90 = 1.6448536269514722
 def plan_errors(name: str, models, cfg, seed: int, run: int, leads: list[int]) -> dict:
     """Per lead: (errors, predicted stds) of X over the band-phase steps of one loop."""
     wwtp, cl = cfg.wwtp, cfg.closed_loop
-    ctrl = closed_loop.build_controller(name, models, wwtp, cl)
+    ctrl = closed_loop.build_controller(name, models, wwtp, cfg.mpc, cl)
     plans: list[tuple[np.ndarray, np.ndarray]] = []
     make_step = ctrl.make_step
 

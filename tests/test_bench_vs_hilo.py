@@ -239,7 +239,8 @@ def test_run_bayes_step_times_match_its_summary():
 
     cfg = CaseStudyConfig()
     cfg = cfg.replace(
-        closed_loop=cfg.closed_loop.replace(jit=False), timing=cfg.timing.replace(steps=3)
+        mpc=cfg.mpc.replace(solver=cfg.mpc.solver.replace(jit=False)),
+        timing=cfg.timing.replace(steps=3),
     )
     rng = np.random.default_rng(0)
     X = np.column_stack([rng.uniform(800, 1200, 12), rng.uniform(50, 150, 12)])

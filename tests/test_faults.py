@@ -38,7 +38,7 @@ from bayesmpc.rundir import LOCK_NAME, run_lock
 SMALL = (
     "[training.bnn]\nn_epochs = 2\n[training.sparse_gp]\nn_inducing = 10\n"
     "[training.gp]\nn_restarts = 1\n"
-    "[closed_loop]\njit = false\n"
+    "[mpc.solver]\njit = false\n"
 )
 
 
@@ -322,10 +322,17 @@ FAULTS = [
     # -- configuration files --------------------------------------------------------------
     Fault(
         "config jit = 'no'",
-        config('[closed_loop]\njit = "no"\n'),
+        config('[mpc.solver]\njit = "no"\n'),
         ("config", "show", *CFG),
         2,
-        "closed_loop.jit",
+        "mpc.solver.jit",
+    ),
+    Fault(
+        "config key in its old place",
+        config("[closed_loop]\njit = false\n"),
+        ("config", "show", *CFG),
+        2,
+        "jit is now [mpc.solver] jit",
     ),
     Fault(
         "config string for a list",

@@ -13,7 +13,8 @@ def test_calibrated_pairs_round_trip_through_a_plain_dict():
     config = CaseStudyConfig(closed_loop=cl)
     again = CaseStudyConfig.from_dict(config.to_dict())
     assert again.closed_loop.calibrated == (("smpc-gp", 1.0), ("smpc-bnn", 2.0))
-    assert again.closed_loop.multiplier("smpc-bnn") == 2.0
+    assert again.closed_loop.multiplier("smpc-bnn", 1.0) == 2.0
+    assert again.closed_loop.multiplier("smpc-true", 1.5) == 1.5
 
 
 @pytest.mark.parametrize(

@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
 
+from bayesmpc import TrackingOCP
 from bayesmpc.case_studies.wwtp.case_study import (
+    MPC_SETTINGS,
     NAMES,
     nominal_mpc,
     nominal_step,
     plant_step,
-    tracking_ocp,
 )
 from bayesmpc.case_studies.wwtp.plant import WWTPSettings
 from bayesmpc.control.mpc import MPC
@@ -68,7 +69,7 @@ def test_mpc_solution_is_optimal_against_perturbations(settings):
 
 
 def test_unknown_solver_rejected(settings):
-    ocp = tracking_ocp(settings, nominal_step(settings), 5)
+    ocp = TrackingOCP.from_settings(nominal_step(settings), MPC_SETTINGS.replace(horizon=5))
     with pytest.raises(ValueError, match="unknown solver"):
         MPC(ocp, settings.dt, settings.x_ref, settings.u_ref, solver="snopt")
 
@@ -82,7 +83,7 @@ def test_bad_state_rejected(settings, x):
 
 def test_failed_solve_falls_back_to_shifted_plan(settings):
     """Exhausting the iteration limit is a failure; the controller applies the shifted plan."""
-    ocp = tracking_ocp(settings, nominal_step(settings), 10)
+    ocp = TrackingOCP.from_settings(nominal_step(settings), MPC_SETTINGS.replace(horizon=10))
     mpc = MPC(ocp, settings.dt, np.array(settings.x_ref), np.array(settings.u_ref))
     mpc.make_step(np.array([900.0, 120.0]), np.array([5500.0]))
     plan = mpc.stats.predicted_u.copy()

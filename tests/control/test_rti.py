@@ -244,12 +244,12 @@ def test_bad_solver_names_and_options_raise_clear_errors():
         )
 
 
-def test_closed_loop_settings_validate_the_solver():
-    from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
+def test_solver_settings_validate_the_solver():
+    from bayesmpc import SolverSettings
 
-    assert ClosedLoopSettings(solver="rti-osqp").solver == "rti-osqp"
-    with pytest.raises(ValueError, match="unknown solver 'fast'"):
-        ClosedLoopSettings(solver="fast")
+    assert SolverSettings(name="rti-osqp").name == "rti-osqp"
+    with pytest.raises(ValueError, match="unknown solver name 'fast'"):
+        SolverSettings(name="fast")
 
 
 @pytest.mark.parametrize("qp", ("hpipm", "osqp"))

@@ -93,7 +93,7 @@ def gamma_episode(
     rate(γ) = 4 % · (1 − γ/2) on 100 band steps, none planned: the target 1 % is met
     from γ = 1.5 on (by the estimate).
     """
-    gamma = float(config_dict["closed_loop"]["backoff_multiplier"])
+    gamma = float(config_dict["mpc"]["backoff_multiplier"])
     k = round(100 * max(0.04 * (1 - gamma / 2), 0.0))
     return {
         "violations": k,

@@ -392,8 +392,9 @@ def test_calibration_bisects_to_the_smallest_gamma_meeting_the_target(run_dir, t
     assert (tmp_path / "run" / CALIBRATION_FILE).is_file()
     assert (tmp_path / "run" / "calibration" / "tradeoff.png").is_file()
     calibrated, info = apply_calibration(tmp_path / "run", CaseStudyConfig())
-    assert calibrated.closed_loop.multiplier("smpc-gp") == 1.5
-    assert calibrated.closed_loop.multiplier("smpc-bnn") == 1.0  # not calibrated: the setting
+    default = calibrated.mpc.backoff_multiplier
+    assert calibrated.closed_loop.multiplier("smpc-gp", default) == 1.5
+    assert calibrated.closed_loop.multiplier("smpc-bnn", default) == 1.0  # not calibrated
     assert info["seed"] == 5
     # an evaluation campaign refuses the calibration seed
     args = type("Args", (), {})()
@@ -413,7 +414,7 @@ def test_calibration_rejects_controllers_without_back_offs(run_dir):
 def test_campaign_target_follows_the_probability(run_dir, tmp_path, cluster):
     shutil.copytree(run_dir, tmp_path / "run")
     config = CaseStudyConfig()
-    config = config.replace(closed_loop=config.closed_loop.replace(probability=0.95))
+    config = config.replace(mpc=config.mpc.replace(probability=0.95))
     summary = run_campaign(
         tmp_path / "run",
         2,
@@ -433,8 +434,8 @@ def test_real_closed_loop_episode_in_a_campaign(run_dir, tmp_path, cluster):
     """The default episode end to end on the cluster: a short band phase, two runs."""
     shutil.copytree(run_dir, tmp_path / "run")
     config = CaseStudyConfig()
-    cl = config.closed_loop.replace(days=31.0, horizon=8, jit=True)
-    config = config.replace(closed_loop=cl)
+    cl = config.closed_loop.replace(days=31.0)
+    config = config.replace(closed_loop=cl, mpc=config.mpc.replace(horizon=8))
     summary = run_campaign(
         tmp_path / "run",
         2,

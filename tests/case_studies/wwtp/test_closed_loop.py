@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from bayesmpc.case_studies.wwtp.case_study import MPC_SETTINGS
 from bayesmpc.case_studies.wwtp.closed_loop import (
     CONTROLLERS,
     ClosedLoopSettings,
@@ -8,7 +9,15 @@ from bayesmpc.case_studies.wwtp.closed_loop import (
     compare_controllers,
 )
 from bayesmpc.case_studies.wwtp.plant import FunnelSettings, WWTPSettings
+from bayesmpc.errors import ConfigError
 from bayesmpc.io import read_json
+
+
+def short_mpc(horizon: int = 8, jit: bool = False, **changes):
+    """The case study's MPC with a short horizon (and without JIT by default)."""
+    solver = MPC_SETTINGS.solver.replace(jit=jit)
+    return MPC_SETTINGS.replace(horizon=horizon, solver=solver, **changes)
+
 
 KEYS = (
     "violations",
@@ -24,8 +33,8 @@ KEYS = (
 
 def test_every_controller_runs_a_short_closed_loop(trained_run):
     wwtp = WWTPSettings(funnel=FunnelSettings(start_time=1.0))
-    cl = ClosedLoopSettings(days=2.0, horizon=8, controllers=CONTROLLERS, jit=False)
-    results = compare_controllers(trained_run, wwtp, cl, progress=False)
+    cl = ClosedLoopSettings(days=2.0, controllers=CONTROLLERS)
+    results = compare_controllers(trained_run, wwtp, short_mpc(), cl, progress=False)
     assert set(results) == set(CONTROLLERS)
     on_disk = read_json(trained_run / "closed_loop.json")
     for name in CONTROLLERS:
@@ -43,6 +52,7 @@ def test_missing_model_is_a_clear_error(tmp_path):
         compare_controllers(
             tmp_path,
             WWTPSettings(),
+            MPC_SETTINGS,
             ClosedLoopSettings(days=1.0),
             controllers=("smpc-gp",),
             progress=False,
@@ -55,29 +65,32 @@ def test_unknown_controller():
 
 
 @pytest.mark.parametrize(
-    ("field", "value"),
+    ("key", "where"),
     [
-        ("tightening", "second-order"),
-        ("hessian", "bfgs"),
-        ("learned_mean", "gp"),
-        ("passes", 0),
-        ("probability", 1.0),
-        ("horizon", 0),
-        ("coarse_stages", -1),
-        ("coarse_stages", 32),
-        ("coarse_factor", 0),
+        ("horizon", r"\[mpc\] horizon"),
+        ("coarse_stages", r"\[mpc\] coarse_stages"),
+        ("probability", r"\[mpc\] probability"),
+        ("backoff_multiplier", r"\[mpc\] backoff_multiplier"),
+        ("soft_penalty", r"\[mpc\] soft_penalty"),
+        ("tightening", r"\[mpc\] tightening"),
+        ("learned_mean", r"\[mpc\] learned_mean"),
+        ("max_iter", r"\[mpc\.solver\] max_iter"),
+        ("jit", r"\[mpc\.solver\] jit"),
+        ("hessian", r"\[mpc\.solver\] hessian"),
+        ("passes", r"\[mpc\.solver\] passes"),
+        ("solver", r"\[mpc\.solver\] name"),
     ],
 )
-def test_bad_closed_loop_settings(field, value):
-    with pytest.raises(ValueError, match=field):
-        ClosedLoopSettings(**{field: value})
+def test_moved_closed_loop_keys_name_their_new_place(key, where):
+    with pytest.raises(ConfigError, match=rf"closed_loop: .*{key} is now {where}"):
+        ClosedLoopSettings.from_dict({key: 1}, where="closed_loop")
 
 
 def test_coarse_stages_make_the_stage_grid():
     """horizon counts stages: 40 with the last 8 coarse see 32 + 8 x 4 intervals."""
-    cl = ClosedLoopSettings(horizon=40, coarse_stages=8, coarse_factor=4)
-    assert cl.stage_steps == (1,) * 32 + (4,) * 8
-    assert ClosedLoopSettings().stage_steps == (1,) * 32
+    mpc = MPC_SETTINGS.replace(horizon=40, coarse_stages=8, coarse_factor=4)
+    assert mpc.stage_steps == (1,) * 32 + (4,) * 8
+    assert MPC_SETTINGS.stage_steps == (1,) * 32
 
 
 def test_band_violation_distance():
@@ -100,10 +113,8 @@ def test_known_forecast_gives_the_stochastic_mpc_the_true_influent(trained_run):
     from bayesmpc.disturbances.base import KnownFuture
 
     wwtp = WWTPSettings(funnel=FunnelSettings(start_time=1.0))
-    cl = ClosedLoopSettings(
-        days=1.0, horizon=8, jit=False, forecast=InfluentForecastSettings(model="known")
-    )
-    ctrl = build_controller("smpc-gp", load_models(trained_run), wwtp, cl)
+    cl = ClosedLoopSettings(days=1.0, forecast=InfluentForecastSettings(model="known"))
+    ctrl = build_controller("smpc-gp", load_models(trained_run), wwtp, short_mpc(), cl)
     assert isinstance(ctrl.disturbance, KnownFuture)
     run_episode(ctrl, "smpc-gp", wwtp, cl, seed=5, run=1)
     influent, _ = realization(wwtp, 5, 1, 8)
@@ -126,8 +137,9 @@ def test_coarse_stages_run_a_real_episode(trained_run, name):
     from bayesmpc.case_studies.wwtp.closed_loop import build_controller, load_models, run_episode
 
     wwtp = WWTPSettings(funnel=FunnelSettings(start_time=0.5))
-    cl = ClosedLoopSettings(days=1.0, horizon=8, coarse_stages=3, coarse_factor=4)
-    ctrl = build_controller(name, load_models(trained_run), wwtp, cl)
+    cl = ClosedLoopSettings(days=1.0)
+    mpc = short_mpc(jit=True, coarse_stages=3, coarse_factor=4)
+    ctrl = build_controller(name, load_models(trained_run), wwtp, mpc, cl)
     assert ctrl.ocp.node_offsets[-1] == 5 + 3 * 4
     _, summary = run_episode(ctrl, name, wwtp, cl, seed=5, run=1)
     assert summary["failures"] <= summary["n_steps"] // 4

@@ -95,6 +95,26 @@ def test_bad_settings():
         discretize(monod_model(), 0.1, method="rk45")
 
 
+@pytest.mark.parametrize("key", ["Q", "Qt", "R", "Rc", "x_lb", "x_ub", "u_lb", "u_ub", "x_scale"])
+def test_mpc_keys_in_the_plant_section_name_their_new_place(key):
+    from bayesmpc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=rf"wwtp: .*{key} is now \[mpc\] {key}"):
+        WWTPSettings.from_dict({key: [1.0]}, where="wwtp")
+
+
+def test_the_case_study_config_reads_the_mpc_section(tmp_path):
+    from bayesmpc.case_studies.wwtp.case_study import MPC_SETTINGS
+    from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
+
+    path = tmp_path / "c.toml"
+    path.write_text('[mpc]\nhorizon = 40\nQ = [1, 2]\n[mpc.solver]\nname = "ipopt"\n')
+    cfg = CaseStudyConfig.from_toml(path)
+    assert cfg.mpc.horizon == 40 and cfg.mpc.Q == (1.0, 2.0)
+    assert cfg.mpc.solver.name == "ipopt" and cfg.mpc.solver.jit == MPC_SETTINGS.solver.jit
+    assert cfg.mpc.R == MPC_SETTINGS.R and cfg.mpc.probability == 0.99
+
+
 def test_settings_round_trip_toml(tmp_path):
     s = WWTPSettings(dt=0.25)
     (tmp_path / "c.toml").write_text(s.to_toml())

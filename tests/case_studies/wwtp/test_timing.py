@@ -32,7 +32,7 @@ def _tiny_config(run: Path, **timing) -> CaseStudyConfig:
     return cfg.replace(
         wwtp=WWTPSettings(funnel=FunnelSettings(start_time=1.0)),
         training=model_training_settings(run, "sparse-gp"),
-        closed_loop=cfg.closed_loop.replace(horizon=6, jit=False, max_iter=5),
+        mpc=cfg.mpc.replace(horizon=6, solver=cfg.mpc.solver.replace(jit=False, max_iter=5)),
         timing=TINY.replace(**timing),
     )
 

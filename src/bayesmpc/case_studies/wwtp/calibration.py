@@ -16,8 +16,8 @@ compared with the target, a grid and then bisection (the rate falls as γ grows)
 
 The result, ``RUN/calibration.json``, records the seed, the runs, every evaluated γ and
 the chosen γ per controller. ``bayesmpc closed-loop`` and ``bayesmpc campaign`` read it
-(the chosen γ become ``closed_loop.calibrated``), and a campaign refuses the
-calibration seed, so evaluation never reuses calibration data. Each candidate's
+(the chosen γ become ``closed_loop.calibrated``, overriding ``mpc.backoff_multiplier``),
+and a campaign refuses the calibration seed, so evaluation never reuses calibration data. Each candidate's
 campaign lives in ``RUN/calibration/<controller>/gamma-<γ>/`` and resumes like any
 campaign; ``RUN/calibration/tradeoff.{png,svg}`` plots violation rate against the cost
 of the band phase for every evaluated γ (the price of safety).
@@ -128,7 +128,7 @@ def calibrate(
 
     config = config if config is not None else CaseStudyConfig()
     cal: CalibrationSettings = config.calibration
-    cl = config.closed_loop
+    cl, mpc = config.closed_loop, config.mpc
     controllers = tuple(dict.fromkeys(controllers))
     for name in controllers:
         if not name.startswith("smpc-"):
@@ -136,7 +136,7 @@ def calibrate(
                 f"controllers must be stochastic MPCs (smpc-*): only they have back-offs, "
                 f"got {name!r}"
             )
-    target = cl.target_rate
+    target = mpc.target_rate
     run_dir = Path(run_dir)
 
     def campaign(name: str, cfg: CaseStudyConfig, out_name: str) -> dict[str, Any]:
@@ -156,7 +156,9 @@ def calibrate(
         return summary["results"][name]
 
     def evaluate(name: str, gamma: float) -> dict[str, Any]:
-        cfg = config.replace(closed_loop=cl.replace(backoff_multiplier=gamma, calibrated=()))
+        cfg = config.replace(
+            mpc=mpc.replace(backoff_multiplier=gamma), closed_loop=cl.replace(calibrated=())
+        )
         result = campaign(name, cfg, _campaign_name(name, gamma))
         value = rate_bound(result, cal.metric, cal.bound)
         return {
@@ -204,7 +206,7 @@ def calibrate(
         "runs": cal.runs,
         "metric": cal.metric,
         "bound": cal.bound,
-        "probability": cl.probability,
+        "probability": mpc.probability,
         "target": target,
         "controllers": out,
         "references": references,

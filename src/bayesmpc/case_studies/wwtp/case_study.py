@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
 from bayesmpc import (
     MPC,
-    CovariancePropagation,
-    HybridModel,
+    MPCSettings,
+    SolverSettings,
     TrackingOCP,
     discretize,
     reference_integrator,
@@ -25,6 +27,30 @@ from bayesmpc.case_studies.wwtp.plant import (
 
 NAMES = (STATES, INPUTS, PARAMS)
 UNITS = {"X": "mg/L", "S": "mg/L", "F": "L/d", "Sf": "mg/L"}
+BAND_STATES = (0,)
+"""The soft (chance) constrained states: the biomass X, whose band is the funnel."""
+
+MPC_SETTINGS = MPCSettings(
+    horizon=32,
+    Q=(10.0, 10.0),
+    Qt=(10.0, 10.0),
+    R=(1.0,),
+    Rc=(5.0e3,),
+    x_lb=(0.0, 0.0),
+    x_ub=(math.inf, math.inf),
+    u_lb=(0.0,),
+    u_ub=(2.0,),
+    x_scale=(1000.0, 100.0),
+    u_scale=(1.0,),
+    probability=0.99,
+    soft_penalty=1.0e10,
+    solver=SolverSettings(name="rti", jit=True),
+)
+"""The case study's MPC (``[mpc]`` of its configuration): the spec's weights, bounds and
+horizon, the biomass band as a 99 % chance constraint with the exact penalty 1e10 per
+scaled unit (1e7 per mg/L and step: above the cost of any plan that keeps the band, so
+the band is left only where no plan over the horizon keeps it; 1e7 traded the band for
+tracking cost), solved by the real-time iteration with compiled learned terms."""
 
 
 def nominal_step(settings: WWTPSettings) -> ca.Function:
@@ -40,49 +66,6 @@ def plant_model_step(settings: WWTPSettings) -> ca.Function:
 def plant_step(settings: WWTPSettings) -> ca.Function:
     """True Contois plant integrated by CVODES over one sampling interval."""
     return reference_integrator(contois_plant(settings.plant), settings.dt)
-
-
-def tracking_ocp(
-    settings: WWTPSettings,
-    step: ca.Function,
-    horizon: int,
-    band: bool = False,
-    propagation: CovariancePropagation | None = None,
-    probability: float = 0.99,
-    cost_trace: bool = False,
-    soft_penalty: float = 1.0e4,
-    tightening: str = "zero-order",
-    linearized: HybridModel | None = None,
-    edge_allocation: str = "split",
-    backoff_multiplier: float = 1.0,
-    stage_steps: tuple[int, ...] = (),
-) -> TrackingOCP:
-    """The case study's tracking OCP; ``band`` adds the soft biomass band constraint."""
-    chance = np.array([probability]) if propagation is not None else np.zeros(0)
-    return TrackingOCP(
-        step=step,
-        horizon=horizon,
-        Q=np.array(settings.Q),
-        Qt=np.array(settings.Qt),
-        R=np.array(settings.R),
-        Rc=np.array(settings.Rc),
-        x_lb=np.array(settings.x_lb),
-        x_ub=np.array(settings.x_ub),
-        u_lb=np.array(settings.u_lb),
-        u_ub=np.array(settings.u_ub),
-        x_scale=np.array(settings.x_scale),
-        u_scale=np.array(settings.u_scale),
-        soft_states=(0,) if band else (),
-        soft_penalty=soft_penalty,
-        propagation=propagation,
-        chance_probability=chance,
-        edge_allocation=edge_allocation,
-        backoff_multiplier=backoff_multiplier,
-        cost_trace=cost_trace,
-        tightening=tightening,
-        linearized=linearized,
-        stage_steps=stage_steps,
-    )
 
 
 def band_bounds(settings: WWTPSettings):
@@ -108,13 +91,19 @@ def nominal_mpc(
     x_ref: np.ndarray | None = None,
     u_ref: np.ndarray | None = None,
     solver: str = "ipopt",
+    mpc: MPCSettings = MPC_SETTINGS,
 ) -> MPC:
-    """The nominal tracking MPC (also the training-data generator)."""
-    ocp = tracking_ocp(settings, nominal_step(settings), horizon)
-    return MPC(
-        ocp,
+    """The nominal tracking MPC (also the training-data generator).
+
+    Weights, bounds, scales and IPOPT options from ``mpc``; its own ``horizon`` (of
+    one-interval stages) and ``solver``, which the data generation sets
+    (``DataSettings.horizon`` and ``solver``).
+    """
+    own = mpc.replace(horizon=horizon, coarse_stages=0, solver=mpc.solver.replace(name=solver))
+    return MPC.from_settings(
+        TrackingOCP.from_settings(nominal_step(settings), own),
+        own,
         settings.dt,
         np.array(settings.x_ref if x_ref is None else x_ref),
         np.array(settings.u_ref if u_ref is None else u_ref),
-        solver=solver,
     )

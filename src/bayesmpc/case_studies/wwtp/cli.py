@@ -212,7 +212,7 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         cl = cl.replace(controllers=args.controllers)
     with run_lock(args.run, "closed-loop", subdirs=("closed_loop", "figures")):
         results = compare_controllers(
-            args.run, cfg.wwtp, cl, seed=args.seed, progress=not args.quiet
+            args.run, cfg.wwtp, cfg.mpc, cl, seed=args.seed, progress=not args.quiet
         )
     print(
         f"{'controller':16s} {'violations':>10s} {'max [mg/L]':>10s} {'median ms':>10s} "
@@ -420,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-calibration",
         action="store_true",
-        help="ignore RUN/calibration.json (use closed_loop.backoff_multiplier)",
+        help="ignore RUN/calibration.json (use mpc.backoff_multiplier)",
     )
 
     p = add(
@@ -475,7 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-calibration",
         action="store_true",
-        help="ignore RUN/calibration.json (use closed_loop.backoff_multiplier)",
+        help="ignore RUN/calibration.json (use mpc.backoff_multiplier)",
     )
     p.add_argument(
         "--name",

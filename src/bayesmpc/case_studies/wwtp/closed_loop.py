@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -21,32 +22,31 @@ from bayesmpc import (
     HybridModel,
     IndependentOutputs,
     KnownFuture,
+    MPCSettings,
     TimeKernel,
+    TrackingOCP,
     Trajectory,
     classify_violations,
-    coarse_grid,
     linearize,
     lqr_gain,
     simulate,
     state_features,
 )
 from bayesmpc.case_studies.wwtp.case_study import (
+    BAND_STATES,
     NAMES,
     band_bounds,
     nominal_step,
     plant_model_step,
     plant_step,
-    tracking_ocp,
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, funnel_bounds
 from bayesmpc.case_studies.wwtp.train import load_models
-from bayesmpc.control.ocp import EDGE_ALLOCATIONS, TIGHTENINGS
-from bayesmpc.control.solvers import HESSIANS
 from bayesmpc.learning.registry import known_kinds
 from bayesmpc.settings import Settings, setting
 from bayesmpc.simulation.diagnosis import calibration_counts, standardized_errors
 from bayesmpc.simulation.noise import gaussian_noise
-from bayesmpc.validation import check_int, check_nonnegative, check_positive, check_probability
+from bayesmpc.validation import check_int, check_positive
 
 KIND_OF = {"gp": "gp", "sparse-gp": "sparse-gp", "bnn": "bnn"}
 CLAIRVOYANT = "clairvoyant"
@@ -116,35 +116,41 @@ class InfluentForecastSettings(Settings):
         return GaussianProcessForecast([kernel], window=self.window, stride=self.stride)
 
 
+MPC_KEYS: dict[str, str] = {
+    **{
+        k: f"[mpc] {k}"
+        for k in (
+            "horizon",
+            "coarse_stages",
+            "coarse_factor",
+            "probability",
+            "edge_allocation",
+            "backoff_multiplier",
+            "soft_penalty",
+            "cost_trace",
+            "learned_mean",
+            "tightening",
+        )
+    },
+    **{k: f"[mpc.solver] {k}" for k in ("max_iter", "passes", "jit", "hessian")},
+    "solver": "[mpc.solver] name",
+}
+"""Keys that earlier versions had in ``[closed_loop]`` and where each went."""
+
+
 @dataclass(frozen=True)
 class ClosedLoopSettings(Settings):
-    """The closed-loop experiment of spec section 8."""
+    """The closed-loop experiment of spec section 8: its length, the controllers compared
+    and how the case study builds them around the ``[mpc]`` settings (the MPC's own
+    weights, horizon, chance constraints and solver)."""
+
+    moved_keys: ClassVar[Mapping[str, str]] = MPC_KEYS
 
     days: float = setting(50.0, "length of the closed loop, d")
-    horizon: int = setting(32, "MPC horizon N, stages (of one sampling interval unless coarse)")
-    coarse_stages: int = setting(
-        0,
-        "how many of the last stages span coarse_factor sampling intervals each, input held "
-        "(bayesmpc.coarse_grid): the plan then sees (N - c + c * coarse_factor) dt ahead",
-    )
-    coarse_factor: int = setting(4, "sampling intervals per coarse stage")
-    probability: float = setting(
-        0.99,
-        "chance-constraint probability of the biomass band; the single source of the "
-        "back-offs, the campaign target (1 - p) and the target line in the figures",
-    )
-    edge_allocation: str = setting(
-        "split",
-        "two-sided band: split (each edge gets (1-p)/2, so P(inside) >= p by the union bound) "
-        "or per-edge (each edge 1-p)",
-    )
-    backoff_multiplier: float = setting(
-        1.0, "gamma: the back-offs are gamma * q * sigma (1 = the Gaussian theory)"
-    )
     calibrated: tuple[tuple[str, float], ...] = setting(
         (),
         "per-controller gamma from `bayesmpc calibrate` ((name, gamma) pairs); read from "
-        "RUN/calibration.json by closed-loop and campaign, overriding backoff_multiplier",
+        "RUN/calibration.json by closed-loop and campaign, overriding mpc.backoff_multiplier",
     )
     feedback: bool = setting(
         True,
@@ -154,97 +160,27 @@ class ClosedLoopSettings(Settings):
     forecast: InfluentForecastSettings = setting(
         InfluentForecastSettings(), "forecast of the influent S_f over the horizon"
     )
-    soft_penalty: float = setting(
-        1.0e10,
-        "exact (L1) penalty per unit slack of the band, in units of x_scale (1e10 = 1e7 per "
-        "mg/L and step: above the cost of any plan that keeps the band, so the band is left "
-        "only where no plan over the horizon keeps it; 1e7 traded the band for tracking cost)",
-    )
-    cost_trace: bool = setting(False, "add the trace terms of the expected quadratic cost")
     controllers: tuple[str, ...] = setting(DEFAULT_CONTROLLERS, "controllers compared")
-    max_iter: int = setting(100, "IPOPT iteration limit per step")
-    learned_mean: str = setting(
-        "linearized",
-        "learned mean in the NLP: exact (inlined) or linearized (first-order along the last plan)",
-    )
-    passes: int = setting(
-        1,
-        "linearize-and-solve passes per step (linearized mean / zero-order tightening); "
-        "each pass re-evaluates the learned terms at the last solution",
-    )
-    jit: bool = setting(
-        True, "compile the learned model's per-stage terms with the C compiler (~10 s per model)"
-    )
-    hessian: str = setting(
-        "exact", "IPOPT Hessian: exact (second derivatives by AD) or limited-memory (L-BFGS)"
-    )
-    tightening: str = setting(
-        "zero-order",
-        "chance-constraint tightening: zero-order (back-offs along the last plan) or full",
-    )
     caution: bool = setting(
         False, "inflate the learned variance away from the training inputs (learning/support.py)"
-    )
-    solver: str = setting(
-        "rti",
-        "MPC solver: rti / rti-<qp> (real-time iteration: one Gauss-Newton SQP step per MPC "
-        "step, a few in strong transients, IPOPT on its failed or poor steps) or ipopt",
     )
 
     def validate(self) -> None:
         check_positive("days", self.days)
-        check_int("horizon", self.horizon, minimum=1)
-        check_int("coarse_stages", self.coarse_stages, minimum=0)
-        if self.coarse_stages >= self.horizon:
-            raise ValueError(
-                f"coarse_stages must be < horizon ({self.horizon}): the first stage is one "
-                f"sampling interval, got {self.coarse_stages}"
-            )
-        check_int("coarse_factor", self.coarse_factor, minimum=1)
-        check_probability("probability", self.probability)
-        if self.edge_allocation not in EDGE_ALLOCATIONS:
-            raise ValueError(
-                f"edge_allocation must be one of {EDGE_ALLOCATIONS}, got {self.edge_allocation!r}"
-            )
-        check_nonnegative("backoff_multiplier", self.backoff_multiplier)
         for entry in self.calibrated:
             if len(entry) != 2 or entry[0] not in CONTROLLERS or float(entry[1]) < 0:
                 raise ValueError(
                     f"calibrated must hold (controller, gamma >= 0) pairs, got {entry!r}"
                 )
-
-        if self.tightening not in TIGHTENINGS:
-            raise ValueError(f"tightening must be one of {TIGHTENINGS}, got {self.tightening!r}")
-        if self.hessian not in HESSIANS:
-            raise ValueError(f"hessian must be one of {HESSIANS}, got {self.hessian!r}")
-        check_int("passes", self.passes, minimum=1)
-        from bayesmpc.control.solvers import check_solver
-
-        check_solver(self.solver)
-        if self.learned_mean not in ("exact", "linearized"):
-            raise ValueError(
-                f"learned_mean must be 'exact' or 'linearized', got {self.learned_mean!r}"
-            )
         for name in self.controllers:
             if name not in CONTROLLERS:
                 raise ValueError(
                     f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}"
                 )
 
-    def multiplier(self, name: str) -> float:
-        """The back-off multiplier gamma of controller ``name``."""
-        return float(dict(self.calibrated).get(name, self.backoff_multiplier))
-
-    @property
-    def stage_steps(self) -> tuple[int, ...]:
-        """Sampling intervals per MPC stage (``TrackingOCP.stage_steps``)."""
-        fine = self.horizon - self.coarse_stages
-        return coarse_grid(fine, self.coarse_stages, self.coarse_factor)
-
-    @property
-    def target_rate(self) -> float:
-        """The violation rate the chance constraint promises, 1 - probability."""
-        return 1.0 - self.probability
+    def multiplier(self, name: str, default: float) -> float:
+        """The back-off multiplier gamma of controller ``name`` (``default`` if not calibrated)."""
+        return float(dict(self.calibrated).get(name, default))
 
 
 def model_kind(name: str) -> str | None:
@@ -278,7 +214,7 @@ def hybrid_model(
     )
 
 
-def feedback_gain(wwtp: WWTPSettings, hm: HybridModel) -> np.ndarray:
+def feedback_gain(wwtp: WWTPSettings, mpc: MPCSettings, hm: HybridModel) -> np.ndarray:
     """LQR gain (nu × nx) of the hybrid mean model linearized at the reference.
 
     Weights: the OCP's Q, and R + Rc on the input (the rate penalty is what keeps the
@@ -287,16 +223,25 @@ def feedback_gain(wwtp: WWTPSettings, hm: HybridModel) -> np.ndarray:
     A, B = linearize(
         hm.mean_step(), np.array(wwtp.x_ref), np.array(wwtp.u_ref), np.array([wwtp.influent.base])
     )
-    return lqr_gain(A, B, np.array(wwtp.Q), np.array(wwtp.R) + np.array(wwtp.Rc))
+    u = mpc.input_vectors(B.shape[1])
+    return lqr_gain(A, B, mpc.state_vectors(A.shape[0])["Q"], u["R"] + u["Rc"])
 
 
 def build_controller(
-    name: str, models: dict[str, IndependentOutputs], wwtp: WWTPSettings, cl: ClosedLoopSettings
+    name: str,
+    models: dict[str, IndependentOutputs],
+    wwtp: WWTPSettings,
+    mpc: MPCSettings,
+    cl: ClosedLoopSettings,
 ) -> MPC:
-    """Build controller ``name`` once (its NLP is re-solved every step)."""
+    """Build controller ``name`` once (its NLP is re-solved every step).
+
+    The OCP and solver are ``mpc``'s, with the back-off multiplier of ``cl.calibrated``
+    where ``name`` is calibrated; the band is the soft (chance) constraint on X.
+    """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")
-    propagation = linearized = disturbance = None
+    propagation = hm = disturbance = None
     stochastic = name.startswith("smpc-")
     if name == "nominal":
         step = nominal_step(wwtp)
@@ -312,39 +257,22 @@ def build_controller(
             hm = hybrid_model(wwtp, _model_for(name, models), cl.caution)
         step = hm.mean_step()
         if stochastic:
-            K = feedback_gain(wwtp, hm) if cl.feedback else None
+            K = feedback_gain(wwtp, mpc, hm) if cl.feedback else None
             propagation = hm.propagation(K=K)
-        if cl.learned_mean == "linearized":
-            linearized = hm
         if stochastic or cl.forecast.in_hybrid:
             disturbance = cl.forecast.build()
-    ocp = tracking_ocp(
-        wwtp,
-        step,
-        cl.horizon,
-        band=True,
-        propagation=propagation,
-        probability=cl.probability,
-        cost_trace=cl.cost_trace,
-        soft_penalty=cl.soft_penalty,
-        tightening=cl.tightening,
-        linearized=linearized,
-        edge_allocation=cl.edge_allocation,
-        backoff_multiplier=cl.multiplier(name),
-        stage_steps=cl.stage_steps,
+    mpc = mpc.replace(backoff_multiplier=cl.multiplier(name, mpc.backoff_multiplier))
+    ocp = TrackingOCP.from_settings(
+        step, mpc, hybrid=hm, propagation=propagation, soft_states=BAND_STATES
     )
-    return MPC(
+    return MPC.from_settings(
         ocp,
+        mpc,
         wwtp.dt,
         np.array(wwtp.x_ref),
         np.array(wwtp.u_ref),
         soft_bounds=band_bounds(wwtp),
-        max_iter=cl.max_iter,
-        hessian=cl.hessian,
-        jit=cl.jit,
-        passes=cl.passes,
         disturbance=disturbance,
-        solver=cl.solver,
     )
 
 
@@ -361,8 +289,11 @@ def band_violations(wwtp: WWTPSettings, t: np.ndarray, X: np.ndarray) -> np.ndar
     return np.maximum(lo - X, 0.0) + np.maximum(X - hi, 0.0)
 
 
-def closed_loop_cost(wwtp: WWTPSettings, traj: Trajectory, from_time: float = 0.0) -> float:
-    """Realized stage cost sum of the spec (states after each step, inputs and rates).
+def closed_loop_cost(
+    wwtp: WWTPSettings, ocp: TrackingOCP, traj: Trajectory, from_time: float = 0.0
+) -> float:
+    """Realized stage cost sum of the spec (states after each step, inputs and rates),
+    with the weights ``Q``, ``R`` and ``Rc`` of the controller's ``ocp``.
 
     Only steps whose input is applied at ``t ≥ from_time`` (d) count: ``from_time = 0``
     is the whole run, which start-up dominates; the band's start time gives the cost
@@ -372,9 +303,9 @@ def closed_loop_cost(wwtp: WWTPSettings, traj: Trajectory, from_time: float = 0.
     eu = traj.u - np.array(wwtp.u_ref)
     du = np.diff(np.vstack([np.array(wwtp.u_ref)[None, :], traj.u]), axis=0)
     stage = (
-        np.sum(ex**2 * np.array(wwtp.Q), axis=1)
-        + np.sum(eu**2 * np.array(wwtp.R), axis=1)
-        + np.sum(du**2 * np.array(wwtp.Rc), axis=1)
+        np.sum(ex**2 * ocp.Q, axis=1)
+        + np.sum(eu**2 * ocp.R, axis=1)
+        + np.sum(du**2 * ocp.Rc, axis=1)
     )
     return float(np.sum(stage[traj.t[:-1] >= from_time]))
 
@@ -430,7 +361,7 @@ def run_episode(
     summary = {
         "violations": int(np.sum(viol > 0)),
         "max_violation": float(viol.max()),
-        "cost": closed_loop_cost(wwtp, traj),
+        "cost": closed_loop_cost(wwtp, controller.ocp, traj),
         "total_time_s": float(traj.solve_time_s.sum()),
         "wall_time_s": wall,
         "median_step_ms": float(np.median(ms)),
@@ -439,7 +370,7 @@ def run_episode(
         "soft_slack_max": float(traj.slack_max.max()),
         "n_steps": steps,
         "n_band_steps": int(np.sum(traj.t[1:] >= wwtp.funnel.start_time)),
-        "band_cost": closed_loop_cost(wwtp, traj, from_time=wwtp.funnel.start_time),
+        "band_cost": closed_loop_cost(wwtp, controller.ocp, traj, from_time=wwtp.funnel.start_time),
         "backoff_multiplier": controller.ocp.backoff_multiplier,
         **episode_diagnosis(wwtp, traj),
     }
@@ -449,6 +380,7 @@ def run_episode(
 def compare_controllers(
     run_dir: str | os.PathLike,
     wwtp: WWTPSettings,
+    mpc: MPCSettings,
     cl: ClosedLoopSettings,
     seed: int = 0,
     controllers: tuple[str, ...] | None = None,
@@ -460,8 +392,8 @@ def compare_controllers(
     ``closed_loop/<controller>.csv`` (the trajectory) and ``figures/closed_loop.{png,svg}``.
     Nothing is written until every controller has run and the figure is drawn.
 
-    Every summary records the ``seed``, ``days`` and ``settings_digest`` (of the plant
-    and closed-loop settings other than the controller list) it was computed with.
+    Every summary records the ``seed``, ``days`` and ``settings_digest`` (of the plant,
+    MPC and closed-loop settings other than the controller list) it was computed with.
     When ``closed_loop.json`` already holds other controllers:
 
     - computed with the same settings, they are kept and the new ones merged in;
@@ -495,6 +427,7 @@ def compare_controllers(
     check_int("seed", seed, minimum=0)
     settings = {
         "wwtp": wwtp.to_dict(),
+        "mpc": mpc.to_dict(),
         "closed_loop": {k: v for k, v in cl.to_dict().items() if k != "controllers"},
         "seed": seed,
     }
@@ -505,7 +438,7 @@ def compare_controllers(
     results: dict[str, dict[str, Any]] = {}
     trajectories: dict[str, Any] = {}
     for name in tqdm(names, desc="closed loop", unit="controller", disable=not progress):
-        controller = build_controller(name, models, wwtp, cl)
+        controller = build_controller(name, models, wwtp, mpc, cl)
         traj, summary = run_episode(controller, name, wwtp, cl, seed, 0)
         if summary["n_steps"] > 0 and summary["failures"] >= summary["n_steps"]:
             raise ComputationError(

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from bayesmpc import MPCSettings
 from bayesmpc.case_studies.wwtp.calibration import CalibrationSettings
+from bayesmpc.case_studies.wwtp.case_study import MPC_SETTINGS
 from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
 from bayesmpc.case_studies.wwtp.data import DataSettings
 from bayesmpc.case_studies.wwtp.evaluate import EvaluationSettings
@@ -18,7 +20,12 @@ from bayesmpc.settings import Settings, setting
 class CaseStudyConfig(Settings):
     """Every setting of the wastewater case study, grouped by stage."""
 
-    wwtp: WWTPSettings = setting(WWTPSettings(), "plant, disturbance, references and MPC weights")
+    wwtp: WWTPSettings = setting(WWTPSettings(), "plant, disturbance, band and references")
+    mpc: MPCSettings = setting(
+        MPC_SETTINGS,
+        "the MPC of every controller: weights, bounds, scales, horizon, chance constraint "
+        "(its probability is also the campaign target) and, in [mpc.solver], the solver",
+    )
     data: DataSettings = setting(DataSettings(), "training-data generation")
     training: TrainingSettings = setting(TrainingSettings(), "GP, sparse GP and BNN settings")
     evaluation: EvaluationSettings = setting(

@@ -832,7 +832,7 @@ def evaluate_run(
         ensure_support(bundle, run_dir / kind, data_dir)
     step = step_response(wwtp, settings, bundles)
     F_range = steady_state_range(data_dir, settings.steady_after)
-    horizon = getattr(getattr(config, "closed_loop", None), "horizon", 32)
+    horizon = getattr(getattr(config, "mpc", None), "horizon", 32)
     steps, steps_table = step_band_study(wwtp, settings, bundles, F_range, horizon)
     loro = loro_curves = None
     loro_kinds = [k for k in bundles if k in settings.leave_one_run_out_models]

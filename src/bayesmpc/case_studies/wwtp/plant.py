@@ -4,14 +4,17 @@ States ``x = (X, S)``: biomass and substrate, mg/L. Input ``u = F``: flow rate, 
 Parameter ``p = S_f``: influent substrate, mg/L. Time in days.
 
 The true plant grows by Contois kinetics; the nominal control model by Monod
-kinetics with deliberately mismatched parameters. Every number of the case study
-lives in :class:`WWTPSettings` and its nested settings.
+kinetics with deliberately mismatched parameters. Every number of the plant lives in
+:class:`WWTPSettings` and its nested settings; those of its MPC in
+``case_study.MPC_SETTINGS`` (the ``[mpc]`` section of the configuration).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import ClassVar
 
 import casadi as ca
 import numpy as np
@@ -23,6 +26,8 @@ from bayesmpc.validation import check_nonnegative, check_positive
 STATES = ("X", "S")
 INPUTS = ("F",)
 PARAMS = ("Sf",)
+MPC_KEYS = ("Q", "Qt", "R", "Rc", "x_lb", "x_ub", "u_lb", "u_ub", "x_scale", "u_scale")
+"""Keys that earlier versions had in ``[wwtp]``; they are ``[mpc]`` settings now."""
 
 
 @dataclass(frozen=True)
@@ -86,7 +91,13 @@ class FunnelSettings(Settings):
 
 @dataclass(frozen=True)
 class WWTPSettings(Settings):
-    """Every number of the wastewater case study: plant, noise, references, MPC."""
+    """The wastewater plant: kinetics, influent, band, sampling, noise and references.
+
+    The controller's weights, bounds and scales are the case study's ``[mpc]`` section
+    (a :class:`~bayesmpc.MPCSettings`, ``case_study.MPC_SETTINGS``).
+    """
+
+    moved_keys: ClassVar[Mapping[str, str]] = {k: f"[mpc] {k}" for k in MPC_KEYS}
 
     plant: PlantParameters = setting(PlantParameters(), "kinetic parameters")
     influent: InfluentSettings = setting(InfluentSettings(), "influent disturbance")
@@ -104,16 +115,6 @@ class WWTPSettings(Settings):
     ref_spread: float = setting(
         0.1, "training runs draw each reference from U((1-a) ref, (1+a) ref); this is a"
     )
-    Q: tuple[float, ...] = setting((10.0, 10.0), "diagonal stage weight on states")
-    Qt: tuple[float, ...] = setting((10.0, 10.0), "diagonal terminal weight on states")
-    R: tuple[float, ...] = setting((1.0,), "diagonal weight on input deviation")
-    Rc: tuple[float, ...] = setting((5.0e3,), "diagonal weight on input rate u_k - u_{k-1}")
-    x_lb: tuple[float, ...] = setting((0.0, 0.0), "state lower bounds, mg/L")
-    x_ub: tuple[float, ...] = setting((math.inf, math.inf), "state upper bounds, mg/L")
-    u_lb: tuple[float, ...] = setting((0.0,), "input lower bound, L/d")
-    u_ub: tuple[float, ...] = setting((2.0,), "input upper bound, L/d")
-    x_scale: tuple[float, ...] = setting((1000.0, 100.0), "typical state magnitudes for scaling")
-    u_scale: tuple[float, ...] = setting((1.0,), "typical input magnitude for scaling")
 
     def validate(self) -> None:
         check_positive("dt", self.dt)
@@ -127,17 +128,7 @@ class WWTPSettings(Settings):
             ("noise_std", 2),
             ("x0", 2),
             ("x_ref", 2),
-            ("Q", 2),
-            ("Qt", 2),
-            ("x_lb", 2),
-            ("x_ub", 2),
-            ("x_scale", 2),
             ("u_ref", 1),
-            ("R", 1),
-            ("Rc", 1),
-            ("u_lb", 1),
-            ("u_ub", 1),
-            ("u_scale", 1),
         ):
             if len(getattr(self, name)) != size:
                 raise ValueError(f"{name} must have {size} entries, got {getattr(self, name)}")
@@ -206,7 +197,8 @@ class Influent:
 def funnel_bounds(settings: WWTPSettings, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Lower and upper biomass bounds (mg/L) at times ``t`` (days).
 
-    Before ``funnel.start_time`` only the box bounds hold.
+    Before ``funnel.start_time`` there is no band: the bounds are those of a
+    concentration, ``(0, inf)``; the lower edge is never below 0.
     """
     f = settings.funnel
     t = np.asarray(t, dtype=float)
@@ -214,6 +206,6 @@ def funnel_bounds(settings: WWTPSettings, t: np.ndarray) -> tuple[np.ndarray, np
     lower = (x_ref - f.half_width) * np.tanh(f.lower_rate * t + f.lower_offset)
     upper = (x_ref + f.half_width) * np.tanh(f.upper_rate * t + f.upper_offset)
     active = t >= f.start_time
-    lower = np.where(active, np.maximum(lower, settings.x_lb[0]), settings.x_lb[0])
-    upper = np.where(active, np.minimum(upper, settings.x_ub[0]), settings.x_ub[0])
+    lower = np.where(active, np.maximum(lower, 0.0), 0.0)
+    upper = np.where(active, upper, np.inf)
     return lower, upper

@@ -76,6 +76,7 @@ def _fixed(value: float | None, decimals: int = 1) -> str:
 def _setup(results: Mapping[str, Any], quick: bool) -> list[Block]:
     cfg = results["config"]
     d, tr, cl, tm = cfg["data"], cfg["training"], cfg["closed_loop"], cfg.get("timing", {})
+    mpc = cfg["mpc"]
     band = cfg["wwtp"]["funnel"]["start_time"]
     n = results["data"]
     items = [
@@ -87,9 +88,9 @@ def _setup(results: Mapping[str, Any], quick: bool) -> list[Block]:
         f"{tr['sparse_gp']['n_inducing']} inducing points on the whole training split, and a BNN "
         f"({', '.join(str(h) for h in tr['bnn']['hidden'])} ReLU units) trained by PBP for "
         f"{tr['bnn']['n_epochs']} epochs.",
-        f"Closed loop: {cl['days']:g} d, horizon N = {cl['horizon']}, biomass band from "
-        f"t = {band:g} d, chance-constraint probability {cl['probability']:g} "
-        f"({cl['tightening']} tightening); controllers {', '.join(cl['controllers'])}.",
+        f"Closed loop: {cl['days']:g} d, horizon N = {mpc['horizon']}, biomass band from "
+        f"t = {band:g} d, chance-constraint probability {mpc['probability']:g} "
+        f"({mpc['tightening']} tightening); controllers {', '.join(cl['controllers'])}.",
     ]
     if tm:
         items.append(

@@ -98,7 +98,8 @@ QUICK_OVERRIDES: dict[str, Any] = {
     "evaluation": {"step_days": 10.0, "heatmap_resolution": 60},
     # 8 d of closed loop (64 steps) instead of 50 d, without the C compilation of the
     # learned terms (10-25 s per controller; it saves a few ms per step).
-    "closed_loop": {"days": 8.0, "jit": False},
+    "closed_loop": {"days": 8.0},
+    "mpc": {"solver": {"jit": False}},
     # Start-up from X0 = 0.2 takes about 20 d, and the tanh edges need t > 13 d to
     # leave room for X_ref. So the quick plant starts near the steady state, the band's
     # tanh factors are shifted close to their settled values (offsets 2.5: on [4, 8] d the
@@ -175,7 +176,7 @@ def _evaluate_stage(out: Path, cfg: CaseStudyConfig) -> None:
 def _closed_loop_stage(out: Path, cfg: CaseStudyConfig, seed: int, progress: bool) -> None:
     from bayesmpc.case_studies.wwtp.closed_loop import compare_controllers
 
-    compare_controllers(out, cfg.wwtp, cfg.closed_loop, seed=seed, progress=progress)
+    compare_controllers(out, cfg.wwtp, cfg.mpc, cfg.closed_loop, seed=seed, progress=progress)
 
 
 def _timing_stage(out: Path, cfg: CaseStudyConfig, seed: int, progress: bool, jobs: int) -> None:
@@ -310,7 +311,7 @@ def reproduce(
             cl = dict(c["closed_loop"])
             step(
                 "closed-loop",
-                {"wwtp": c["wwtp"], "closed_loop": cl, "seed": seed},
+                {"wwtp": c["wwtp"], "mpc": c["mpc"], "closed_loop": cl, "seed": seed},
                 lambda: _closed_loop_stage(out, cfg, seed, progress),
                 inputs=[out / k for k in _closed_loop_kinds(cfg)],
                 outputs=STAGE_OUTPUTS["closed-loop"],
@@ -320,6 +321,7 @@ def reproduce(
                 "timing",
                 {
                     "wwtp": c["wwtp"],
+                    "mpc": c["mpc"],
                     "training": c["training"],
                     "closed_loop": cl_timing,
                     "timing": c["timing"],

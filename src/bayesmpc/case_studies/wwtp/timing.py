@@ -1,7 +1,7 @@
 """Computation-time study (spec section 8): stochastic-MPC step time versus GP size.
 
 The study times the stochastic MPC with learned models trained on growing data, in
-both formulations of the learned mean (``closed_loop.learned_mean``):
+both formulations of the learned mean (``mpc.learned_mean``):
 
 - ``exact``: the learned model inlined in every stage of the NLP (the paper's
   formulation): the solver evaluates the learned mean and its derivatives at every
@@ -217,7 +217,7 @@ def timed_closed_loop(
     name = f"smpc-{kind}"
     cl = _closed_loop_settings(config, name, steps)
     tic = time.perf_counter()
-    controller = build_controller(name, {kind: bundle}, config.wwtp, cl)
+    controller = build_controller(name, {kind: bundle}, config.wwtp, config.mpc, cl)
     build_s = time.perf_counter() - tic
     cpu: list[float] = []
     if step_times:
@@ -255,18 +255,21 @@ def study_controller(
 ) -> tuple[MPC, dict[str, float]]:
     """``smpc-<kind>`` on ``bundle`` with ``learned_mean``, as the study builds it.
 
-    The closed-loop settings with ``timing.jit``; returns the controller and its build
-    times (s): ``{"build_s": wall, "build_cpu_s": CPU}``.
+    The case study's MPC with the study's two overrides: ``learned_mean`` (the study
+    times both formulations) and ``timing.jit`` for ``mpc.solver.jit`` (compiling an
+    exact GP of hundreds of points takes longer than the study). Returns the
+    controller and its build times (s): ``{"build_s": wall, "build_cpu_s": CPU}``.
     """
     from bayesmpc.case_studies.wwtp.closed_loop import build_controller
 
     check_choice("learned_mean", learned_mean, FORMULATIONS)
     name = f"smpc-{kind}"
-    cl = config.closed_loop.replace(
-        controllers=(name,), learned_mean=learned_mean, jit=config.timing.jit
+    cl = config.closed_loop.replace(controllers=(name,))
+    mpc = config.mpc.replace(
+        learned_mean=learned_mean, solver=config.mpc.solver.replace(jit=config.timing.jit)
     )
     tic, cpu = time.perf_counter(), time.process_time()
-    controller = build_controller(name, {kind: bundle}, config.wwtp, cl)
+    controller = build_controller(name, {kind: bundle}, config.wwtp, mpc, cl)
     return controller, {
         "build_s": time.perf_counter() - tic,
         "build_cpu_s": time.process_time() - cpu,
@@ -549,8 +552,8 @@ def timing_study(
         "settings": t.to_dict(),
         "seed": seed,
         "controller": "smpc (stochastic MPC, chance-constrained band)",
-        "solver": config.closed_loop.solver,
-        "horizon": config.closed_loop.horizon,
+        "solver": config.mpc.solver.name,
+        "horizon": config.mpc.horizon,
         "formulations": list(t.formulations),
         "clock": t.clock,
         "jit": t.jit,

@@ -28,13 +28,27 @@ from bayesmpc.montecarlo.runlog import callable_name, fingerprint
 # ---------------------------------------------------------------------- worker side
 
 
+def _section(config: CaseStudyConfig, cls: type, default: Any) -> Any:
+    """The ``cls`` section of ``config``, or ``default`` if it has none."""
+    for value in vars(config).values():
+        if isinstance(value, cls):
+            return value
+    return default
+
+
 def _closed_loop_settings(config: CaseStudyConfig) -> Any:
+    """The closed-loop section of ``config``."""
     from bayesmpc.case_studies.wwtp.closed_loop import ClosedLoopSettings
 
-    for value in vars(config).values():
-        if isinstance(value, ClosedLoopSettings):
-            return value
-    return ClosedLoopSettings()
+    return _section(config, ClosedLoopSettings, ClosedLoopSettings())
+
+
+def _mpc_settings(config: CaseStudyConfig) -> Any:
+    """The MPC section of ``config``: its probability is the campaign's target."""
+    from bayesmpc import MPCSettings
+    from bayesmpc.case_studies.wwtp.case_study import MPC_SETTINGS
+
+    return _section(config, MPCSettings, MPC_SETTINGS)
 
 
 def closed_loop_episode(
@@ -53,7 +67,7 @@ def closed_loop_episode(
         name,
         models,
         config_dict,
-        lambda: closed_loop.build_controller(name, models, config.wwtp, cl),
+        lambda: closed_loop.build_controller(name, models, config.wwtp, _mpc_settings(config), cl),
     )
     out = closed_loop.run_episode(controller, name, config.wwtp, cl, seed, run)
     traj, summary = out if isinstance(out, tuple) else (None, out)

@@ -26,6 +26,7 @@ from bayesmpc.case_studies.wwtp.campaign.constants import (
 from bayesmpc.case_studies.wwtp.campaign.engine import (
     CampaignParams,
     _closed_loop_settings,
+    _mpc_settings,
     campaign_fingerprint,
     campaign_task,
     closed_loop_episode,
@@ -238,7 +239,7 @@ def run_campaign(
         "seed": seed,
         "runs": runs,
         "controllers": list(plan.controllers),
-        "target_violation_rate": _closed_loop_settings(plan.config).target_rate,
+        "target_violation_rate": _mpc_settings(plan.config).target_rate,
         "confidence": CONFIDENCE,
         "intervals": INTERVALS_DOC,
         "wall_time_s": mc.wall_time_s,
@@ -254,7 +255,7 @@ def run_campaign(
         "results": {
             c: summarize_controller(
                 [done[run_key(c, i)]["result"] for i in range(runs)],
-                target=_closed_loop_settings(plan.config).target_rate,
+                target=_mpc_settings(plan.config).target_rate,
             )
             for c in plan.controllers
         },
