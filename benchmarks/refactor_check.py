@@ -1,4 +1,4 @@
-"""Same numbers before and after the WWTP package move (issue 12).
+"""Same numbers before and after a refactor (issue 12: the WWTP package move, the MPC settings).
 
 Runs the default reference closed loop (default configuration, seed 0, run 0) of each
 controller with the trained models of ``--run``, and records under ``--phase``
@@ -11,7 +11,10 @@ of the machine) and every trajectory digest agrees exactly. Run:
     PYTHONPATH=/work/main/src nice -n 10 python benchmarks/refactor_check.py --run DIR --phase before
     PYTHONPATH=src nice -n 10 python benchmarks/refactor_check.py --run DIR --phase after
 
-The import falls back to the module paths before the move so one script serves both.
+The import falls back to the module paths before the move, and the controller is built
+with or without the configuration's ``[mpc]`` section, so one script serves both sides.
+``--out`` keeps each refactor's record in its own file (the MPC settings:
+``benchmarks/results/mpc_settings_check.json``).
 """
 
 from __future__ import annotations
@@ -66,13 +69,22 @@ def code_commit() -> dict[str, Any]:
     }
 
 
+def build_controller(name: str, models: dict[str, Any], config: Any) -> Any:
+    """``closed_loop.build_controller`` of either side: with the ``[mpc]`` section or without."""
+    if hasattr(config, "mpc"):
+        return closed_loop.build_controller(
+            name, models, config.wwtp, config.mpc, config.closed_loop
+        )
+    return closed_loop.build_controller(name, models, config.wwtp, config.closed_loop)
+
+
 def reference_loops(run: Path, controllers: list[str], seed: int) -> dict[str, Any]:
     """Summary (timings removed) and trajectory digest of each controller's closed loop."""
     config = load_config(None)
     models = closed_loop.load_models(run)
     out: dict[str, Any] = {}
     for name in tqdm(controllers, desc="reference closed loop", unit="controller"):
-        controller = closed_loop.build_controller(name, models, config.wwtp, config.closed_loop)
+        controller = build_controller(name, models, config)
         traj, summary = closed_loop.run_episode(
             controller, name, config.wwtp, config.closed_loop, seed, 0
         )
@@ -113,9 +125,10 @@ def main() -> None:
     }
     result = read_json(args.out) if args.out.exists() else {}
     result[args.phase] = record
+    out = "" if args.out == RESULT else f" --out {args.out}"
     result["command"] = (
         "python benchmarks/refactor_check.py --run DIR --phase {before,after} "
-        f"--controllers {','.join(controllers)} --seed {args.seed}"
+        f"--controllers {','.join(controllers)} --seed {args.seed}{out}"
     )
     result["compared"] = (
         "every summary field except the timings "
