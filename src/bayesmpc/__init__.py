@@ -10,6 +10,14 @@ use (``import bayesmpc`` stays cheap):
 >>> import bayesmpc
 >>> "MPC" in bayesmpc.__all__
 True
+
+An MPC's weights, bounds, horizon, chance constraints and solver are one settings
+object, :class:`MPCSettings` (its solver a nested :class:`SolverSettings`):
+
+>>> from bayesmpc import MPCSettings, SolverSettings
+>>> s = MPCSettings(horizon=20, Q=(1.0,), R=(0.1,), solver=SolverSettings(name="rti"))
+>>> s.solver.name, s.probability
+('rti', 0.95)
 """
 
 from __future__ import annotations

@@ -1,0 +1,122 @@
+"""The WWTP case study imports the core through ``bayesmpc`` only, not its internal modules.
+
+Every ``import`` / ``from … import`` of every file of ``bayesmpc.case_studies.wwtp`` is
+read with ``ast``. An import of a module of the core's subpackages (``bayesmpc.control.…``,
+``bayesmpc.learning.…``, …) fails the test unless it is in :data:`NOT_YET_PUBLIC`: the
+names the case study still takes from internals (issue 12, item 3, not finished). The
+list may only shrink: exporting a name from ``bayesmpc`` (docstring with an example, API
+reference) or moving it into the case study removes its entry.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import bayesmpc.case_studies.wwtp as wwtp
+
+INTERNAL = ("control", "learning", "simulation", "montecarlo", "disturbances", "systems", "report")
+"""The core's subpackages: their modules are internal, ``bayesmpc`` is the front door."""
+
+NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
+    {
+        ("bayesmpc.control.propagation", "vech_indices"),
+        ("bayesmpc.control.solvers", "SOLVERS"),
+        ("bayesmpc.learning.base", "Regressor"),
+        ("bayesmpc.learning.bundles", "ModelFiles"),
+        ("bayesmpc.learning.bundles", "load_models"),
+        ("bayesmpc.learning.metrics", "calibration_curve"),
+        ("bayesmpc.learning.metrics", "gaussian_nll"),
+        ("bayesmpc.learning.metrics", "interval_coverage"),
+        ("bayesmpc.learning.metrics", "miscalibration_area"),
+        ("bayesmpc.learning.metrics", "rmse"),
+        ("bayesmpc.learning.registry", "build_regressor"),
+        ("bayesmpc.learning.registry", "known_kinds"),
+        ("bayesmpc.learning.scaling", "Standardizer"),
+        ("bayesmpc.learning.settings", "ModelSettings"),
+        ("bayesmpc.learning.support", "support_from_training"),
+        ("bayesmpc.montecarlo.crossover", "bootstrap_crossover"),
+        ("bayesmpc.montecarlo.crossover", "median_summary"),
+        ("bayesmpc.montecarlo.intervals", "CONFIDENCE"),
+        ("bayesmpc.montecarlo.intervals", "proportion"),
+        ("bayesmpc.montecarlo.runlog", "callable_name"),
+        ("bayesmpc.montecarlo.runlog", "fingerprint"),
+        ("bayesmpc.report.document", "Block"),
+        ("bayesmpc.report.document", "Figure"),
+        ("bayesmpc.report.document", "Table"),
+        ("bayesmpc.report.document", "fmt"),
+        ("bayesmpc.report.document", "write_document"),
+        ("bayesmpc.report.figures", "calibration_figure"),
+        ("bayesmpc.report.figures", "campaign_figure"),
+        ("bayesmpc.report.figures", "save_figure"),
+        ("bayesmpc.report.figures", "std_heatmaps_figure"),
+        ("bayesmpc.report.figures", "step_response_figure"),
+        ("bayesmpc.report.figures", "styled_figure"),
+        ("bayesmpc.report.figures", "tradeoff_figure"),
+        ("bayesmpc.report.timing_figure", "save_timing_figure"),
+        ("bayesmpc.simulation.diagnosis", "calibration_counts"),
+        ("bayesmpc.simulation.diagnosis", "calibration_summary"),
+        ("bayesmpc.simulation.diagnosis", "merge_counts"),
+        ("bayesmpc.simulation.diagnosis", "standardized_errors"),
+        ("bayesmpc.simulation.noise", "gaussian_noise"),
+    }
+)
+
+
+def _is_internal(module: str) -> bool:
+    parts = module.split(".")
+    return len(parts) >= 3 and parts[0] == "bayesmpc" and parts[1] in INTERNAL
+
+
+def internal_imports(root: Path) -> set[tuple[str, str, str]]:
+    """``(file, module, name)`` of every import of an internal module under ``root``."""
+    found: set[tuple[str, str, str]] = set()
+    for path in sorted(root.rglob("*.py")):
+        where = path.relative_to(root).as_posix()
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                if _is_internal(node.module):
+                    found |= {(where, node.module, a.name) for a in node.names}
+                elif node.module == "bayesmpc":  # `from bayesmpc import control` is one too
+                    found |= {
+                        (where, f"bayesmpc.{a.name}", "*") for a in node.names if a.name in INTERNAL
+                    }
+            elif isinstance(node, ast.Import):
+                found |= {
+                    (where, a.name, "*")
+                    for a in node.names
+                    if _is_internal(a.name) or a.name in {f"bayesmpc.{p}" for p in INTERNAL}
+                }
+    return found
+
+
+def test_the_case_study_imports_no_new_internal_name() -> None:
+    root = Path(wwtp.__file__).parent
+    new = sorted((f, m, n) for f, m, n in internal_imports(root) if (m, n) not in NOT_YET_PUBLIC)
+    assert not new, (
+        "the WWTP case study imports bayesmpc internals; import them from bayesmpc "
+        f"(export them first) or move them into the case study: {new}"
+    )
+
+
+def test_the_list_of_names_not_yet_public_only_shrinks() -> None:
+    root = Path(wwtp.__file__).parent
+    used = {(m, n) for _, m, n in internal_imports(root)}
+    stale = sorted(NOT_YET_PUBLIC - used)
+    assert not stale, f"no longer imported, remove from NOT_YET_PUBLIC: {stale}"
+
+
+def test_the_checker_sees_every_import_form(tmp_path: Path) -> None:
+    (tmp_path / "a.py").write_text(
+        "import bayesmpc.control.mpc\n"
+        "from bayesmpc.learning.gp import ExactGP\n"
+        "from bayesmpc import control, MPC\n"
+        "def f():\n    from bayesmpc.report.figures import save_figure\n"
+        "from bayesmpc.io import write_json\n"
+    )
+    assert internal_imports(tmp_path) == {
+        ("a.py", "bayesmpc.control.mpc", "*"),
+        ("a.py", "bayesmpc.learning.gp", "ExactGP"),
+        ("a.py", "bayesmpc.control", "*"),
+        ("a.py", "bayesmpc.report.figures", "save_figure"),
+    }
