@@ -25,7 +25,8 @@ def _config(rounds: int = 2, runs: int = 2) -> CaseStudyConfig:
     """Loops of 3 d (24 steps) of a horizon-8 stochastic MPC; the band is not reached."""
     config = CaseStudyConfig()
     return config.replace(
-        closed_loop=config.closed_loop.replace(days=3.0, horizon=8),
+        closed_loop=config.closed_loop.replace(days=3.0),
+        mpc=config.mpc.replace(horizon=8),
         refine=RefineSettings(rounds=rounds, runs=runs, seed=70),
     )
 

@@ -213,7 +213,7 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         cl = cl.replace(controllers=args.controllers)
     with run_lock(args.run, "closed-loop", subdirs=("closed_loop", "figures")):
         results = compare_controllers(
-            args.run, cfg.wwtp, cl, seed=args.seed, progress=not args.quiet
+            args.run, cfg.wwtp, cfg.mpc, cl, seed=args.seed, progress=not args.quiet
         )
     print(
         f"{'controller':16s} {'violations':>10s} {'max [mg/L]':>10s} {'median ms':>10s} "
@@ -429,7 +429,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-calibration",
         action="store_true",
-        help="ignore RUN/calibration.json (use closed_loop.backoff_multiplier)",
+        help="ignore RUN/calibration.json (use mpc.backoff_multiplier)",
     )
 
     p = add(
@@ -484,7 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--no-calibration",
         action="store_true",
-        help="ignore RUN/calibration.json (use closed_loop.backoff_multiplier)",
+        help="ignore RUN/calibration.json (use mpc.backoff_multiplier)",
     )
     p.add_argument(
         "--name",
@@ -532,8 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--config",
         type=_existing_file,
         default=None,
-        help="TOML file overriding the defaults ([refine] rounds, runs, seed; [closed_loop] "
-        "the controller design of the loops; [training] the refits)",
+        help="TOML file overriding the defaults ([refine] rounds, runs, seed; [mpc] and "
+        "[closed_loop] the controller design of the loops; [training] the refits)",
     )
 
     p = add(

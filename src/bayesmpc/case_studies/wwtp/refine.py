@@ -244,8 +244,7 @@ def _fitted_digest(model_dir: Path) -> str | None:
 
 def _transitions(runs_path: Path, campaign: dict[str, Any], controller: str) -> pd.DataFrame:
     """The transitions of ``controller``'s loops of ``campaign`` (its summary) in its run log."""
-    from bayesmpc.case_studies.wwtp.campaign.engine import run_key
-    from bayesmpc.montecarlo.runlog import finished_runs, read_runs
+    from bayesmpc.case_studies.wwtp.campaign import finished_runs, read_runs, run_key
 
     records = finished_runs(read_runs(runs_path), campaign["seed"], campaign["fingerprint"])
     frames = [
