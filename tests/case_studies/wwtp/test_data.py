@@ -92,3 +92,16 @@ def test_cli_help(capsys):
         main(["--help"])
     assert exc.value.code == 0
     assert "generate-data" in capsys.readouterr().out
+
+
+def test_data_generation_uses_the_mpc_section(small_data, tmp_path):
+    """A changed [mpc] weight reaches the data-generating nominal MPC (and dataset.json)."""
+    config = tmp_path / "rate.toml"
+    config.write_text("[mpc]\nRc = [50.0]\n")
+    args = ["generate-data", "--out", str(tmp_path / "d"), "--runs", "2", "--days", "3"]
+    assert main([*args, "--seed", "7", "--quiet", "--config", str(config)]) == 0
+    table, meta = load_dataset(tmp_path / "d")
+    base, base_meta = load_dataset(small_data)
+    assert meta["settings"]["mpc"]["Rc"] == [50.0] and base_meta["settings"]["mpc"]["Rc"] == [5e3]
+    # a 100x smaller rate weight lets the flow move faster: the inputs differ
+    assert not np.allclose(table["F"].to_numpy(), base["F"].to_numpy())

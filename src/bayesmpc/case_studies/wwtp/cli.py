@@ -157,7 +157,9 @@ def _cmd_generate_data(args: argparse.Namespace) -> int:
         **{k: v for k, v in (("runs", args.runs), ("days", args.days)) if v is not None}
     )
     with run_lock(args.out, "generate-data"):
-        table, summary = generate_dataset(cfg.wwtp, data, seed=args.seed, progress=not args.quiet)
+        table, summary = generate_dataset(
+            cfg.wwtp, data, seed=args.seed, progress=not args.quiet, mpc=cfg.mpc
+        )
         write_dataset(args.out, table, summary)
     print(
         f"wrote {summary['n_points']} transitions ({summary['n_train']} train, "

@@ -12,8 +12,14 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from bayesmpc import Trajectory, __version__, read_json, simulate, write_json
-from bayesmpc.case_studies.wwtp.case_study import NAMES, nominal_mpc, nominal_step, plant_step
+from bayesmpc import MPCSettings, Trajectory, __version__, read_json, simulate, write_json
+from bayesmpc.case_studies.wwtp.case_study import (
+    MPC_SETTINGS,
+    NAMES,
+    nominal_mpc,
+    nominal_step,
+    plant_step,
+)
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings
 from bayesmpc.control.solvers import SOLVERS
 from bayesmpc.errors import DataError, MissingInputError
@@ -76,24 +82,32 @@ def transitions(traj: Trajectory, nominal: Any, run: int) -> pd.DataFrame:
 
 
 def generate_dataset(
-    wwtp: WWTPSettings, data: DataSettings, seed: int, progress: bool = True
+    wwtp: WWTPSettings,
+    data: DataSettings,
+    seed: int,
+    progress: bool = True,
+    mpc: MPCSettings = MPC_SETTINGS,
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """Simulate the data-generating closed loops; returns (transitions table, summary)."""
+    """Simulate the data-generating closed loops; returns (transitions table, summary).
+
+    The nominal MPC takes its weights, bounds, scales and solver options from ``mpc``
+    (the ``[mpc]`` section) and its horizon and solver from ``data``.
+    """
     steps = round(data.days / wwtp.dt)
     f = nominal_step(wwtp)
     plant = plant_step(wwtp)
-    mpc = nominal_mpc(wwtp, data.horizon, solver=data.solver)
+    controller = nominal_mpc(wwtp, data.horizon, solver=data.solver, mpc=mpc)
     frames, solve_ms, failures = [], [], 0
     tic = time.perf_counter()
     for run in tqdm(range(data.runs), desc="generate-data", unit="run", disable=not progress):
         real = run_realization(wwtp, seed, run)
-        mpc.set_reference(real["x_ref"], np.array(wwtp.u_ref))
-        mpc.reset()
+        controller.set_reference(real["x_ref"], np.array(wwtp.u_ref))
+        controller.reset()
         noise = gaussian_noise(real["noise_seed"], steps, np.array(wwtp.noise_std))
         influent = real["influent"]
         traj = simulate(
             plant,
-            mpc,
+            controller,
             np.array(wwtp.x0),
             steps,
             wwtp.dt,
@@ -115,7 +129,7 @@ def generate_dataset(
     summary = {
         "bayesmpc_version": __version__,
         "seed": seed,
-        "settings": {"wwtp": wwtp.to_dict(), "data": data.to_dict()},
+        "settings": {"wwtp": wwtp.to_dict(), "data": data.to_dict(), "mpc": mpc.to_dict()},
         "n_points": len(table),
         "n_train": int((split == "train").sum()),
         "n_test": int(n_test),

@@ -157,7 +157,7 @@ def check_foreign(runner: StageRunner) -> None:
 def _data_stage(out: Path, cfg: CaseStudyConfig, seed: int, progress: bool) -> None:
     from bayesmpc.case_studies.wwtp.data import generate_dataset, write_dataset
 
-    table, summary = generate_dataset(cfg.wwtp, cfg.data, seed=seed, progress=progress)
+    table, summary = generate_dataset(cfg.wwtp, cfg.data, seed=seed, progress=progress, mpc=cfg.mpc)
     write_dataset(out, table, summary)
 
 
@@ -289,7 +289,7 @@ def reproduce(
         try:
             step(
                 "data",
-                {"wwtp": c["wwtp"], "data": c["data"], "seed": seed},
+                {"wwtp": c["wwtp"], "mpc": c["mpc"], "data": c["data"], "seed": seed},
                 lambda: _data_stage(out, cfg, seed, progress),
                 outputs=STAGE_OUTPUTS["data"],
             )
