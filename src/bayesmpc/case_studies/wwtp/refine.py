@@ -64,7 +64,7 @@ CLI_HELP = (
 class RefineSettings(Settings):
     """How ``bayesmpc refine`` aggregates closed-loop data (rounds, loops, seeds)."""
 
-    rounds: int = setting(1, "rounds of closed loops and refitting per model kind")
+    rounds: int = setting(2, "rounds of closed loops and refitting per model kind")
     runs: int = setting(12, "closed loops of smpc-<kind> per round")
     seed: int = setting(
         500,
