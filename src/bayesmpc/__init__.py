@@ -34,6 +34,8 @@ _EXPORTS: dict[str, str] = {
     "discretize_linear": "bayesmpc.systems.base",
     "reference_integrator": "bayesmpc.systems.base",
     # learned mismatch models
+    "Regressor": "bayesmpc.learning.base",
+    "Standardizer": "bayesmpc.learning.scaling",
     "ExactGP": "bayesmpc.learning.gp",
     "SparseGP": "bayesmpc.learning.sparse_gp",
     "PBPNetwork": "bayesmpc.learning.pbp",
@@ -41,6 +43,16 @@ _EXPORTS: dict[str, str] = {
     "GPSettings": "bayesmpc.learning.settings",
     "SparseGPSettings": "bayesmpc.learning.settings",
     "PBPSettings": "bayesmpc.learning.settings",
+    "ModelSettings": "bayesmpc.learning.settings",
+    "known_kinds": "bayesmpc.learning.registry",
+    "build_regressor": "bayesmpc.learning.registry",
+    "load_models": "bayesmpc.learning.bundles",
+    # accuracy and calibration of learned models
+    "rmse": "bayesmpc.learning.metrics",
+    "gaussian_nll": "bayesmpc.learning.metrics",
+    "interval_coverage": "bayesmpc.learning.metrics",
+    "calibration_curve": "bayesmpc.learning.metrics",
+    "miscalibration_area": "bayesmpc.learning.metrics",
     # disturbance models
     "DisturbanceModel": "bayesmpc.disturbances.base",
     "Forecast": "bayesmpc.disturbances.base",
@@ -63,7 +75,12 @@ _EXPORTS: dict[str, str] = {
     # simulation and evaluation
     "simulate": "bayesmpc.simulation.closed_loop",
     "Trajectory": "bayesmpc.simulation.trajectory",
+    "gaussian_noise": "bayesmpc.simulation.noise",
     "classify_violations": "bayesmpc.simulation.diagnosis",
+    "standardized_errors": "bayesmpc.simulation.diagnosis",
+    "calibration_counts": "bayesmpc.simulation.diagnosis",
+    "merge_counts": "bayesmpc.simulation.diagnosis",
+    "calibration_summary": "bayesmpc.simulation.diagnosis",
     "LeastViolationPlanner": "bayesmpc.simulation.oracle",
     # Monte Carlo on Dask
     "run_monte_carlo": "bayesmpc.montecarlo.engine",
@@ -71,6 +88,7 @@ _EXPORTS: dict[str, str] = {
     "MonteCarloIncompleteError": "bayesmpc.montecarlo.engine",
     "read_runs": "bayesmpc.montecarlo.runlog",
     "clopper_pearson_interval": "bayesmpc.montecarlo.intervals",
+    "proportion": "bayesmpc.montecarlo.intervals",
     "wilson_interval": "bayesmpc.montecarlo.intervals",
     "run_bootstrap_interval": "bayesmpc.montecarlo.intervals",
     # artifacts

@@ -40,8 +40,18 @@ class Regressor(abc.ABC):
 
     Subclasses set ``kind`` (the artifact kind, e.g. ``"gp"``) and implement
     :meth:`_fit`, :meth:`_predict`, :meth:`_casadi_expr`, :meth:`_summary`,
-    :meth:`_state` and :meth:`_from_state`. Inputs and outputs are in original units;
-    standardization is internal.
+    :meth:`_state` and :meth:`_from_state`. Inputs and outputs are in original units
+    (variances in output units squared); standardization is internal.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import ExactGP, Regressor
+    >>> X = np.linspace(0.0, 1.0, 20)[:, None]
+    >>> gp: Regressor = ExactGP(n_restarts=0).fit(X, 3.0 * X[:, 0])
+    >>> mean, var = gp.predict(np.array([[0.5]]))
+    >>> gp.kind, round(float(mean[0]), 2), var.shape
+    ('gp', 1.5, (1,))
     """
 
     kind: ClassVar[str]

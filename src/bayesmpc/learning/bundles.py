@@ -19,7 +19,7 @@ from bayesmpc.learning.registry import known_kinds
 from bayesmpc.validation import check_choice
 
 ModelFiles = Mapping[str, Mapping[str, bytes]]
-"""Model files by value: ``files[kind][path relative to the kind's folder] = bytes``."""
+"""Model files by value, ``files[kind][path relative to the kind's folder] = bytes``."""
 
 
 def present_kinds(directory: str | os.PathLike) -> tuple[str, ...]:
@@ -35,13 +35,26 @@ def load_models(
 ) -> dict[str, IndependentOutputs]:
     """``{kind: IndependentOutputs}`` from a directory of ``<kind>/`` folders or from files.
 
-    ``source``: a directory, or :data:`ModelFiles` (written into a private temporary
+    ``source``: a directory, or :data:`~bayesmpc.learning.bundles.ModelFiles` (written into a private temporary
     directory first; every path must stay inside its kind's folder). ``kinds``: the
     kinds to load, in this order (default: every known kind present, possibly none); a
     requested kind that is absent is a :class:`~bayesmpc.errors.MissingInputError`.
     ``features`` and ``outputs``: the feature and output names the caller uses; a bundle
     with others is an :class:`~bayesmpc.errors.ArtifactError`. ``NotADirectoryError``
-    if the directory does not exist.
+    if the directory does not exist. The models predict in the units they were fitted in.
+
+    Example
+    -------
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from bayesmpc import ExactGP, IndependentOutputs, load_models
+    >>> X = np.linspace(0.0, 1.0, 20)[:, None]
+    >>> bundle = IndependentOutputs([ExactGP(n_restarts=0).fit(X, 2.0 * X[:, 0])], ["a"])
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     bundle.save(f"{d}/gp")
+    ...     models = load_models(d, outputs=["a"])
+    >>> list(models), models["gp"].output_names
+    (['gp'], ('a',))
     """
     if isinstance(source, Mapping):
         with tempfile.TemporaryDirectory(prefix="bayesmpc-models-") as tmp:

@@ -25,9 +25,9 @@ from scipy.special import ndtr, ndtri
 from bayesmpc.validation import as_finite_array, check_probability
 
 DEFAULT_LEVELS = np.linspace(0.0, 1.0, 101)
-"""Default expected confidence levels: 0, 0.01, ..., 1 (101 levels).
+"""The default expected confidence levels 0, 0.01, ..., 1 (101 levels).
 
-The end points are included so that the trapezoid of :func:`miscalibration_area`
+The end points are included so that the trapezoid of :func:`~bayesmpc.miscalibration_area`
 spans the whole unit interval (the observed frequency is 0 at p = 0 and 1 at p = 1
 for continuous predictive distributions).
 """
@@ -68,13 +68,35 @@ def _check_predictive(
 
 
 def rmse(y: Any, mean: Any) -> float:
-    """Root-mean-square error between targets ``y`` and predictions ``mean`` (units of y)."""
+    """Root-mean-square error between targets ``y`` and predictions ``mean`` (units of y).
+
+    Example
+    -------
+    >>> from bayesmpc import rmse
+    >>> rmse([1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 3.0, 6.0])
+    1.0
+    """
     y_arr, mean_arr, _ = _check_predictive(y, mean)
     return float(np.sqrt(np.mean((y_arr - mean_arr) ** 2)))
 
 
 def gaussian_nll(y: Any, mean: Any, var: Any) -> float:
-    """Mean over points of ``-log N(y_i; mean_i, var_i)`` (nats; depends on the units of y)."""
+    """Mean over points of ``-log N(y_i; mean_i, var_i)`` (nats; depends on the units of y).
+
+    ``var`` in the units of y squared, > 0 everywhere.
+
+    Example
+    -------
+    >>> import math
+    >>> from bayesmpc import gaussian_nll
+    >>> nll = gaussian_nll([0.0, 0.0], [0.0, 0.0], [1.0, 1.0])
+    >>> math.isclose(nll, 0.5 * math.log(2 * math.pi))
+    True
+    >>> gaussian_nll([0.0], [0.0], [0.0])
+    Traceback (most recent call last):
+    ...
+    ValueError: var must be > 0 everywhere; 1 entries are not (first at index 0: 0.0)
+    """
     y_arr, mean_arr, var_arr = _check_predictive(y, mean, var)
     assert var_arr is not None
     nll = 0.5 * (math.log(2.0 * math.pi) + np.log(var_arr) + (y_arr - mean_arr) ** 2 / var_arr)
@@ -103,8 +125,17 @@ def calibration_curve(
     """Expected confidence levels and observed frequencies (Kuleshov et al. 2018).
 
     ``observed[k]`` is the fraction of points with ``F_i(y_i) <= levels[k]``.
-    ``levels`` defaults to :data:`DEFAULT_LEVELS` (0, 0.01, ..., 1); custom levels
-    must be strictly increasing within [0, 1]. Returns ``(expected, observed)``.
+    ``levels`` defaults to :data:`~bayesmpc.learning.metrics.DEFAULT_LEVELS` (0, 0.01, ..., 1); custom levels
+    must be strictly increasing within [0, 1]. Returns ``(expected, observed)``, both
+    probabilities (dimensionless).
+
+    Example
+    -------
+    >>> from bayesmpc import calibration_curve
+    >>> y, mean, var = [-1.0, 0.0, 1.0, 2.0], [0.0] * 4, [1.0] * 4
+    >>> expected, observed = calibration_curve(y, mean, var, levels=[0.25, 0.5, 0.75])
+    >>> observed.tolist()  # F(y) = 0.16, 0.5, 0.84, 0.98
+    [0.25, 0.5, 0.5]
     """
     expected = DEFAULT_LEVELS.copy() if levels is None else _check_levels(levels)
     cdf = np.sort(predictive_cdf(y, mean, var))
@@ -117,7 +148,15 @@ def miscalibration_area(expected: Any, observed: Any) -> float:
 
     The trapezoid rule applied to ``|observed - expected|`` over ``expected``
     (at least two strictly increasing levels in [0, 1]). With the default 101 levels
-    the quadrature error is below about 0.01 for any curve.
+    the quadrature error is below about 0.01 for any curve. Dimensionless.
+
+    Example
+    -------
+    >>> from bayesmpc import miscalibration_area
+    >>> miscalibration_area([0.0, 0.5, 1.0], [0.0, 0.5, 1.0])  # calibrated
+    0.0
+    >>> miscalibration_area([0.0, 0.5, 1.0], [0.0, 1.0, 1.0])  # overconfident: triangle
+    0.25
     """
     exp_arr = _check_levels(expected)
     obs_arr = _check_1d("observed", observed)
@@ -134,7 +173,14 @@ def interval_coverage(y: Any, mean: Any, var: Any, level: float) -> float:
     """Fraction of points inside the central ``level`` predictive interval.
 
     The interval is ``mean_i +- z sqrt(var_i)`` with ``z = Phi^-1((1 + level) / 2)``;
-    a calibrated model covers a fraction ``level`` of the points. ``level`` in (0, 1).
+    a calibrated model covers a fraction ``level`` of the points. ``level`` in (0, 1);
+    returns a fraction in [0, 1].
+
+    Example
+    -------
+    >>> from bayesmpc import interval_coverage
+    >>> interval_coverage([0.5, -1.0, 3.0, 0.0], [0.0] * 4, [1.0] * 4, level=0.95)
+    0.75
     """
     level = check_probability("level", level)
     y_arr, mean_arr, var_arr = _check_predictive(y, mean, var)

@@ -23,7 +23,14 @@ _KINDS: dict[str, tuple[tuple[str, str], tuple[str, str]]] = {
 
 
 def known_kinds() -> tuple[str, ...]:
-    """Model kinds bayesmpc can train and load."""
+    """Model kinds bayesmpc can train and load, in the registry's order.
+
+    Example
+    -------
+    >>> from bayesmpc import known_kinds
+    >>> known_kinds()
+    ('gp', 'sparse-gp', 'bnn')
+    """
     return tuple(_KINDS)
 
 
@@ -49,6 +56,22 @@ def build_regressor(
     kind: str, settings: ModelSettings | None = None, output: int = 0, seed: int = 0
 ) -> Regressor:
     """An unfitted ``kind`` regressor for output ``output`` from ``settings`` (default:
-    the kind's default settings) and ``seed``."""
+    the kind's default settings) and ``seed``.
+
+    ``kind`` is one of :func:`known_kinds`; ``ValueError`` otherwise. ``settings`` must
+    be that kind's settings class (``TypeError`` otherwise); ``output`` (0-based) picks
+    its per-output values.
+
+    Example
+    -------
+    >>> from bayesmpc import GPSettings, build_regressor
+    >>> gp = build_regressor("gp", GPSettings(n_restarts=0), seed=1)
+    >>> type(gp).__name__, gp.is_fitted
+    ('ExactGP', False)
+    >>> build_regressor("svm")
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown model kind 'svm'; expected one of gp, sparse-gp, bnn
+    """
     cls = regressor_class(kind)
     return cls.from_settings(settings_class(kind)() if settings is None else settings, output, seed)

@@ -14,8 +14,24 @@ from bayesmpc.validation import as_finite_array
 class Standardizer:
     """Affine map ``z = (x - mean) / scale`` per column, fitted on training data.
 
-    A constant column (standard deviation 0) is rejected with ``ValueError``: a
-    regressor cannot learn anything from it and dividing by zero would hide the fact.
+    ``mean`` and ``scale`` (the population standard deviation) are in the columns'
+    original units; ``z`` is dimensionless. A constant column (standard deviation 0)
+    is rejected with ``ValueError``: a regressor cannot learn anything from it and
+    dividing by zero would hide the fact.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import Standardizer
+    >>> s = Standardizer.fit(np.array([[1.0, 10.0], [3.0, 30.0]]))
+    >>> s.mean.tolist(), s.scale.tolist()
+    ([2.0, 20.0], [1.0, 10.0])
+    >>> s.transform([[3.0, 10.0]]).tolist(), s.inverse([[0.0, 1.0]]).tolist()
+    ([[1.0, -1.0]], [[2.0, 30.0]])
+    >>> Standardizer.fit(np.ones((3, 1)))
+    Traceback (most recent call last):
+    ...
+    ValueError: X column(s) [0] are constant; remove them before fitting
     """
 
     mean: np.ndarray

@@ -33,7 +33,25 @@ def _is_number(value: Any) -> bool:
 
 @dataclass(frozen=True)
 class ModelSettings(Settings):
-    """Base of the per-model settings: per-output values and the regressor's arguments."""
+    """Base of the per-model settings: per-output values and the regressor's arguments.
+
+    A subclass lists in ``per_output`` the fields that hold one value for every output
+    or one value per output, and maps its fields to the regressor's keyword arguments
+    in :meth:`for_output`. Units are those of the fields (see each subclass).
+
+    Example
+    -------
+    >>> from bayesmpc import GPSettings, ModelSettings
+    >>> s = GPSettings(noise_variance=(0.1, 0.01))
+    >>> isinstance(s, ModelSettings), s.pick("noise_variance", 1)
+    (True, 0.01)
+    >>> s.for_output(0)["noise_variance"]
+    0.1
+    >>> s.check_outputs(3)
+    Traceback (most recent call last):
+    ...
+    ValueError: noise_variance has 2 entries, but there are 3 outputs; give one entry per output, or one for all
+    """
 
     per_output: ClassVar[tuple[str, ...]] = ()
     """Fields that hold one value for every output, or one value per output."""

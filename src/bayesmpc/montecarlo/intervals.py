@@ -68,7 +68,21 @@ def _check_counts(k: int, n: int) -> None:
 
 
 def proportion(k: int, n: int, confidence: float = CONFIDENCE) -> dict[str, Any]:
-    """Estimate ``k/n`` with its Wilson and Clopper–Pearson intervals (``None`` if n = 0)."""
+    """Estimate ``k/n`` with its Wilson and Clopper–Pearson intervals (``None`` if n = 0).
+
+    ``k`` successes of ``n`` trials; ``confidence`` in (0, 1). A JSON-ready dict:
+    ``k``, ``n``, ``estimate``, ``wilson`` and ``clopper_pearson`` (``[low, high]``),
+    all proportions (not per cent).
+
+    Example
+    -------
+    >>> from bayesmpc import proportion
+    >>> p = proportion(100, 200)
+    >>> p["estimate"], [round(b, 4) for b in p["wilson"]]
+    (0.5, [0.4314, 0.5686])
+    >>> proportion(0, 0)["estimate"] is None
+    True
+    """
     if n == 0:
         return {"k": int(k), "n": 0, "estimate": None, "wilson": None, "clopper_pearson": None}
     return {

@@ -77,7 +77,19 @@ def classify_violations(
 def standardized_errors(
     x_next: np.ndarray, predicted: np.ndarray, predicted_std: np.ndarray
 ) -> np.ndarray:
-    """``z = (x_next − μ) / σ`` where σ > 0 and everything is finite; others dropped."""
+    """``z = (x_next − μ) / σ`` where σ > 0 and everything is finite; others dropped.
+
+    ``x_next`` (realized next states), ``predicted`` (μ, the one-step predicted means)
+    and ``predicted_std`` (σ) share the state's units and are raveled; ``z`` is
+    dimensionless, of length at most theirs.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import standardized_errors
+    >>> standardized_errors([1.0, 2.0, 3.0, 4.0], [0.0, 2.0, 1.0, np.nan], [0.5, 0.0, 1.0, 1.0])
+    array([2., 2.])
+    """
     x, mu, sd = (np.asarray(a, dtype=float).ravel() for a in (x_next, predicted, predicted_std))
     keep = np.isfinite(x) & np.isfinite(mu) & np.isfinite(sd) & (sd > 0)
     return (x[keep] - mu[keep]) / sd[keep]
@@ -89,7 +101,17 @@ def calibration_counts(z: np.ndarray) -> dict[str, Any]:
     ``n``, ``sum_z``, ``sum_z2``, ``pit_counts`` (histogram of Φ(z) in
     ``PIT_BINS`` equal bins) and, per level in ``COVERAGE_LEVELS``, how many ``z`` fell
     inside the central interval ``|z| ≤ Φ⁻¹((1 + level)/2)`` (``inside_90``,
-    ``inside_99``) and beyond its lower and upper end.
+    ``inside_99``) and beyond its lower and upper end (``below_90``, ``above_90``, …).
+    Counts are integers; ``sum_z`` and ``sum_z2`` are dimensionless.
+
+    Example
+    -------
+    >>> from bayesmpc import calibration_counts
+    >>> c = calibration_counts([-3.0, 0.0, 0.1, 2.0])
+    >>> c["n"], c["inside_90"], c["below_90"], c["above_90"], c["inside_99"]
+    (4, 2, 1, 1, 3)
+    >>> c["pit_counts"]
+    [1, 0, 0, 0, 0, 2, 0, 0, 0, 1]
     """
     z = np.asarray(z, dtype=float).ravel()
     counts, _ = np.histogram(norm.cdf(z), bins=PIT_BINS, range=(0.0, 1.0))
@@ -109,7 +131,18 @@ def calibration_counts(z: np.ndarray) -> dict[str, Any]:
 
 
 def merge_counts(parts: list[dict[str, Any]]) -> dict[str, Any]:
-    """Add up :func:`calibration_counts` (or :func:`classify_violations`) dicts."""
+    """Add up :func:`calibration_counts` (or :func:`classify_violations`) dicts.
+
+    Numbers are added key by key and lists element by element (the lists of one key
+    must have one length); a key missing from a part counts as 0.
+
+    Example
+    -------
+    >>> from bayesmpc import calibration_counts, merge_counts
+    >>> total = merge_counts([calibration_counts([0.0]), calibration_counts([5.0, -5.0])])
+    >>> total["n"], total["inside_99"], total["pit_counts"]
+    (3, 1, [1, 0, 0, 0, 0, 1, 0, 0, 0, 1])
+    """
     out: dict[str, Any] = {}
     for part in parts:
         for key, value in part.items():
@@ -122,7 +155,21 @@ def merge_counts(parts: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def calibration_summary(counts: dict[str, Any]) -> dict[str, Any]:
-    """Mean and std of z, coverage per level and the PIT histogram from merged counts."""
+    """Mean and std of z, coverage per level and the PIT histogram from merged counts.
+
+    ``counts`` as :func:`calibration_counts` or :func:`merge_counts` return them;
+    ``{"n": 0}`` if there are none. Mean and std are dimensionless (N(0, 1) if the
+    predictions are calibrated); coverages and PIT frequencies are fractions.
+
+    Example
+    -------
+    >>> from bayesmpc import calibration_counts, calibration_summary
+    >>> s = calibration_summary(calibration_counts([-1.0, 1.0, 0.0, 3.0]))
+    >>> s["mean"], round(s["std"], 3), s["coverage_90"], s["above_90"]
+    (0.75, 1.479, 0.75, 0.25)
+    >>> calibration_summary({})
+    {'n': 0}
+    """
     n = counts.get("n", 0)
     if not n:
         return {"n": 0}
