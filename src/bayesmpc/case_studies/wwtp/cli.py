@@ -20,7 +20,7 @@ import traceback
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
-from bayesmpc import __version__
+from bayesmpc import __version__, known_kinds
 from bayesmpc.case_studies.wwtp.calibration import CLI_HELP as CALIBRATE_HELP
 from bayesmpc.case_studies.wwtp.refine import CLI_HELP as REFINE_HELP
 from bayesmpc.errors import (
@@ -34,7 +34,6 @@ from bayesmpc.errors import (
 )
 from bayesmpc.interrupt import handling_signals
 from bayesmpc.interrupt import requested as requested_interrupt
-from bayesmpc.learning.registry import known_kinds
 
 Handler = Callable[[argparse.Namespace], int]
 MODEL_KINDS = known_kinds()

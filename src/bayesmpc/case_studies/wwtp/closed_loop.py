@@ -26,10 +26,14 @@ from bayesmpc import (
     TimeKernel,
     TrackingOCP,
     Trajectory,
+    calibration_counts,
     classify_violations,
+    gaussian_noise,
+    known_kinds,
     linearize,
     lqr_gain,
     simulate,
+    standardized_errors,
     state_features,
 )
 from bayesmpc.case_studies.wwtp.case_study import (
@@ -42,10 +46,7 @@ from bayesmpc.case_studies.wwtp.case_study import (
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, funnel_bounds
 from bayesmpc.case_studies.wwtp.train import load_models
-from bayesmpc.learning.registry import known_kinds
 from bayesmpc.settings import Settings, setting
-from bayesmpc.simulation.diagnosis import calibration_counts, standardized_errors
-from bayesmpc.simulation.noise import gaussian_noise
 from bayesmpc.validation import check_int, check_positive
 
 KIND_OF = {"gp": "gp", "sparse-gp": "sparse-gp", "bnn": "bnn"}

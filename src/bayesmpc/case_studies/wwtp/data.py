@@ -12,7 +12,15 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from bayesmpc import MPCSettings, Trajectory, __version__, read_json, simulate, write_json
+from bayesmpc import (
+    MPCSettings,
+    Trajectory,
+    __version__,
+    gaussian_noise,
+    read_json,
+    simulate,
+    write_json,
+)
 from bayesmpc.case_studies.wwtp.case_study import (
     MPC_SETTINGS,
     NAMES,
@@ -25,7 +33,6 @@ from bayesmpc.control.solvers import SOLVERS
 from bayesmpc.errors import DataError, MissingInputError
 from bayesmpc.io import atomic_write_text
 from bayesmpc.settings import Settings, setting
-from bayesmpc.simulation.noise import gaussian_noise
 from bayesmpc.validation import check_choice, check_int, check_positive
 
 COLUMNS = ("run", "k", "t", "X", "S", "F", "Sf", "X_next", "S_next", "d_X", "d_S", "split")

@@ -69,7 +69,19 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import fsolve
 
-from bayesmpc import HybridModel, IndependentOutputs, read_json, write_json
+from bayesmpc import (
+    HybridModel,
+    IndependentOutputs,
+    Standardizer,
+    calibration_curve,
+    gaussian_nll,
+    interval_coverage,
+    known_kinds,
+    miscalibration_area,
+    read_json,
+    rmse,
+    write_json,
+)
 from bayesmpc.case_studies.wwtp.case_study import UNITS, nominal_step, plant_step
 from bayesmpc.case_studies.wwtp.data import load_dataset
 from bayesmpc.case_studies.wwtp.plant import WWTPSettings, contois_plant
@@ -84,15 +96,6 @@ from bayesmpc.case_studies.wwtp.train import (
 )
 from bayesmpc.errors import ArtifactError, ConfigError, MissingInputError
 from bayesmpc.io import atomic_write_text
-from bayesmpc.learning.metrics import (
-    calibration_curve,
-    gaussian_nll,
-    interval_coverage,
-    miscalibration_area,
-    rmse,
-)
-from bayesmpc.learning.registry import known_kinds
-from bayesmpc.learning.scaling import Standardizer
 from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import (

@@ -43,10 +43,9 @@ from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from bayesmpc import __version__, read_json, write_json
+from bayesmpc import __version__, known_kinds, read_json, write_json
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 from bayesmpc.errors import ForeignDataError, RunDirectoryLockedError
-from bayesmpc.learning.registry import known_kinds
 from bayesmpc.rundir import run_lock
 from bayesmpc.settings import merge_tables
 from bayesmpc.stages import StageRunner, canonical_json

@@ -11,13 +11,20 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from bayesmpc import GPSettings, IndependentOutputs, PBPSettings, SparseGPSettings, write_json
+from bayesmpc import (
+    GPSettings,
+    IndependentOutputs,
+    ModelSettings,
+    PBPSettings,
+    Regressor,
+    SparseGPSettings,
+    build_regressor,
+    known_kinds,
+    write_json,
+)
+from bayesmpc import load_models as load_bundles
 from bayesmpc.case_studies.wwtp.data import load_dataset
-from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.bundles import ModelFiles
-from bayesmpc.learning.bundles import load_models as load_bundles
-from bayesmpc.learning.registry import build_regressor, known_kinds
-from bayesmpc.learning.settings import ModelSettings
 from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice, check_int, check_positive

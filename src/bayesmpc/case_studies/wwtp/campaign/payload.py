@@ -21,10 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bayesmpc import known_kinds
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 from bayesmpc.case_studies.wwtp.train import load_models
 from bayesmpc.io import to_jsonable
-from bayesmpc.learning.registry import known_kinds
 
 # ----------------------------------------------------------------------------- models
 

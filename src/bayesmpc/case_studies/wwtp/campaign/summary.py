@@ -18,12 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from bayesmpc import run_bootstrap_interval
+from bayesmpc import calibration_summary, merge_counts, proportion, run_bootstrap_interval
 from bayesmpc.case_studies.wwtp.campaign.constants import CAMPAIGN_DIR
 from bayesmpc.case_studies.wwtp.campaign.engine import run_key
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
-from bayesmpc.montecarlo.intervals import proportion
-from bayesmpc.simulation.diagnosis import calibration_summary, merge_counts
 
 DIAGNOSIS_KEYS = (
     "violations_lower",
