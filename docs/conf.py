@@ -11,7 +11,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from bayesmpc import __version__
+from sphinx.pycode import ModuleAnalyzer
+
+from bayesmpc import _EXPORTS, __version__
 
 project = "bayesmpc"
 author = "bayesmpc authors"
@@ -37,6 +39,22 @@ autodoc_type_aliases = {"BoundsFn": "bayesmpc.control.mpc.BoundsFn"}
 EXTERNAL = r"(numpy|np|casadi|ca|pandas|pd|matplotlib|collections|typing|os)(\..*)?"
 nitpicky = True
 nitpick_ignore_regex = [(r"py:.*", EXTERNAL)]
+
+
+def _exported_data_docstring(app, what, name, obj, options, lines) -> None:
+    """An exported constant or type alias (``bayesmpc.CONFIDENCE``) cannot carry its
+    docstring; take the one after its assignment in the module that defines it."""
+    short = name.removeprefix("bayesmpc.")
+    if what == "data" and name == f"bayesmpc.{short}" and short in _EXPORTS:
+        docs = ModuleAnalyzer.for_module(_EXPORTS[short]).find_attr_docs()
+        found = docs.get(("", short))
+        if found:
+            lines[:] = list(found)
+
+
+def setup(app) -> None:
+    app.connect("autodoc-process-docstring", _exported_data_docstring)
+
 
 # Markdown pages: anchors for the section links
 myst_heading_anchors = 3

@@ -1,7 +1,8 @@
 """Every exported name has a docstring with an example, and every example runs as shown.
 
 The examples run as doctests with empty globals, so each one imports what it uses and a
-user can paste it as it stands.
+user can paste it as it stands. A constant or type alias has its docstring after its
+assignment in its module (``tests/exports.py``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from types import ModuleType
 import pytest
 
 import bayesmpc
+from tests.exports import export_docstring, is_data
 
 NAMES = [n for n in bayesmpc.__all__ if n != "__version__"]
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
@@ -21,6 +23,10 @@ FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
 
 def _doctests(obj: object, name: str, module: ModuleType) -> list[doctest.DocTest]:
     """The doctests in ``obj``'s own docstring (not its members')."""
+    if is_data(obj):
+        doc = export_docstring(name.removeprefix("bayesmpc.")) or ""
+        test = doctest.DocTestParser().get_doctest(doc, {}, name, module.__file__, 0)
+        return [test] if test.examples else []
     finder = doctest.DocTestFinder(recurse=False)
     return [t for t in finder.find(obj, name, module=module, globs={}) if t.examples]
 

@@ -7,12 +7,14 @@ import importlib
 import pytest
 
 import bayesmpc
+from tests.exports import attribute_docstring, export_docstring
 
 
 @pytest.mark.parametrize("name", [n for n in bayesmpc.__all__ if n != "__version__"])
 def test_every_export_resolves_and_is_documented(name):
     obj = getattr(bayesmpc, name)
-    assert obj.__doc__ and obj.__doc__.strip(), f"{name} has no docstring"
+    doc = export_docstring(name)
+    assert doc and doc.strip(), f"{name} has no docstring"
     module = importlib.import_module(bayesmpc._EXPORTS[name])
     assert getattr(module, name) is obj
 
@@ -20,3 +22,9 @@ def test_every_export_resolves_and_is_documented(name):
 def test_unknown_name_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no attribute 'Nope'"):
         _ = bayesmpc.Nope
+
+
+def test_exported_data_is_documented_after_its_assignment():
+    assert export_docstring("CONFIDENCE").startswith("The confidence level of every interval")
+    assert export_docstring("ModelFiles").startswith("Model files by value")
+    assert attribute_docstring("bayesmpc.montecarlo.intervals", "BOOTSTRAP_SAMPLES") is None

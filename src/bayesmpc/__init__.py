@@ -47,6 +47,7 @@ _EXPORTS: dict[str, str] = {
     "known_kinds": "bayesmpc.learning.registry",
     "build_regressor": "bayesmpc.learning.registry",
     "load_models": "bayesmpc.learning.bundles",
+    "ModelFiles": "bayesmpc.learning.bundles",
     # accuracy and calibration of learned models
     "rmse": "bayesmpc.learning.metrics",
     "gaussian_nll": "bayesmpc.learning.metrics",
@@ -89,6 +90,7 @@ _EXPORTS: dict[str, str] = {
     "read_runs": "bayesmpc.montecarlo.runlog",
     "clopper_pearson_interval": "bayesmpc.montecarlo.intervals",
     "proportion": "bayesmpc.montecarlo.intervals",
+    "CONFIDENCE": "bayesmpc.montecarlo.intervals",
     "wilson_interval": "bayesmpc.montecarlo.intervals",
     "run_bootstrap_interval": "bayesmpc.montecarlo.intervals",
     # artifacts

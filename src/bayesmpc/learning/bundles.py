@@ -19,7 +19,25 @@ from bayesmpc.learning.registry import known_kinds
 from bayesmpc.validation import check_choice
 
 ModelFiles = Mapping[str, Mapping[str, bytes]]
-"""Model files by value, ``files[kind][path relative to the kind's folder] = bytes``."""
+"""Model files by value, ``files[kind][path relative to the kind's folder] = bytes``.
+
+What :func:`load_models` also accepts instead of a directory, e.g. to send trained
+models to Dask workers without a shared file system.
+
+Example
+-------
+>>> import tempfile
+>>> from pathlib import Path
+>>> import numpy as np
+>>> from bayesmpc import ExactGP, IndependentOutputs, ModelFiles, load_models
+>>> X = np.linspace(0.0, 1.0, 20)[:, None]
+>>> bundle = IndependentOutputs([ExactGP(n_restarts=0).fit(X, 2.0 * X[:, 0])], ["a"])
+>>> with tempfile.TemporaryDirectory() as d:
+...     bundle.save(d)
+...     files: ModelFiles = {"gp": {p.name: p.read_bytes() for p in Path(d).iterdir()}}
+>>> load_models(files)["gp"].output_names
+('a',)
+"""
 
 
 def present_kinds(directory: str | os.PathLike) -> tuple[str, ...]:
@@ -35,8 +53,8 @@ def load_models(
 ) -> dict[str, IndependentOutputs]:
     """``{kind: IndependentOutputs}`` from a directory of ``<kind>/`` folders or from files.
 
-    ``source``: a directory, or :data:`~bayesmpc.learning.bundles.ModelFiles` (written into a private temporary
-    directory first; every path must stay inside its kind's folder). ``kinds``: the
+    ``source``: a directory, or :data:`~bayesmpc.ModelFiles` (written into a private
+    temporary directory first; every path must stay inside its kind's folder). ``kinds``: the
     kinds to load, in this order (default: every known kind present, possibly none); a
     requested kind that is absent is a :class:`~bayesmpc.errors.MissingInputError`.
     ``features`` and ``outputs``: the feature and output names the caller uses; a bundle

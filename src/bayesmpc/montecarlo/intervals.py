@@ -13,7 +13,14 @@ from scipy import stats
 from bayesmpc.validation import check_int
 
 CONFIDENCE = 0.95
-"""The confidence level of every interval unless told otherwise."""
+"""The confidence level of every interval unless told otherwise (a probability).
+
+Example
+-------
+>>> from bayesmpc import CONFIDENCE, proportion, wilson_interval
+>>> proportion(3, 10)["wilson"] == list(wilson_interval(3, 10, CONFIDENCE))
+True
+"""
 
 
 def wilson_interval(k: int, n: int, confidence: float = CONFIDENCE) -> tuple[float, float]:

@@ -22,11 +22,9 @@ NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
     {
         ("bayesmpc.control.propagation", "vech_indices"),
         ("bayesmpc.control.solvers", "SOLVERS"),
-        ("bayesmpc.learning.bundles", "ModelFiles"),
         ("bayesmpc.learning.support", "support_from_training"),
         ("bayesmpc.montecarlo.crossover", "bootstrap_crossover"),
         ("bayesmpc.montecarlo.crossover", "median_summary"),
-        ("bayesmpc.montecarlo.intervals", "CONFIDENCE"),
         ("bayesmpc.montecarlo.runlog", "callable_name"),
         ("bayesmpc.montecarlo.runlog", "fingerprint"),
         ("bayesmpc.report.document", "Block"),

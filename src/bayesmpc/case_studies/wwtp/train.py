@@ -14,6 +14,7 @@ import numpy as np
 from bayesmpc import (
     GPSettings,
     IndependentOutputs,
+    ModelFiles,
     ModelSettings,
     PBPSettings,
     Regressor,
@@ -24,7 +25,6 @@ from bayesmpc import (
 )
 from bayesmpc import load_models as load_bundles
 from bayesmpc.case_studies.wwtp.data import load_dataset
-from bayesmpc.learning.bundles import ModelFiles
 from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice, check_int, check_positive

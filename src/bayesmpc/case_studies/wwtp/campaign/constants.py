@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from bayesmpc.montecarlo.intervals import CONFIDENCE as CONFIDENCE
+from bayesmpc import CONFIDENCE as CONFIDENCE
 
 CAMPAIGN_DIR = "campaign"
 RUNS_FILE = "runs.jsonl"
