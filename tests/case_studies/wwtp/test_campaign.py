@@ -12,6 +12,7 @@ import pytest
 from scipy import stats
 
 from bayesmpc.case_studies.wwtp.campaign import (
+    MAX_ROUNDS,
     CampaignIncompleteError,
     RunLog,
     cached_controller,
@@ -86,7 +87,10 @@ def test_killed_worker_task_is_retried_and_every_run_recorded_once(run_dir, tmp_
     assert sorted(set(made)) == sorted((c, i) for c in CONTROLLERS for i in range(3))
     retried = [c for c in set(made) if made.count(c) > 1]
     assert any(run == 1 for _, run in retried)  # the killed attempt ran again elsewhere
-    assert all(r["round"] == 0 for r in records)  # rescheduled by the scheduler itself
+    # Rescheduled by the scheduler itself (round 0), or, when the killed worker's finished
+    # results are lost with it and the client sees them cancelled (seen under load, CI),
+    # resubmitted by the client in a later round: either way within MAX_ROUNDS.
+    assert all(0 <= r["round"] < MAX_ROUNDS for r in records)
     # results are the deterministic ones, computed with the models shipped by value
     for rec in records:
         expected = fake_episode(rec["controller"], {}, CaseStudyConfig().to_dict(), 5, rec["run"])
