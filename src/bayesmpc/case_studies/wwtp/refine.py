@@ -121,8 +121,9 @@ def refine_models(
     """Refine the ``kinds`` models of ``run_dir`` by closed-loop data; write ``out_dir``.
 
     See the module doc for the rounds and the layout. Resumes: finished loops are read
-    from their round's run log, not rerun, and a refit whose saved model records the same training data and settings
-    (``summary.json``: ``refine.data_digest``) is not repeated.
+    from their round's run log, not rerun, and a refit whose saved model records the
+    same training data and settings (``summary.json``: ``refine.data_digest``) is not
+    repeated.
     Returns the summary written to ``out_dir/refine.json``.
     """
     from bayesmpc.case_studies.wwtp.campaign.constants import RUNS_FILE

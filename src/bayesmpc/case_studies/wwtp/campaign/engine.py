@@ -9,6 +9,7 @@ by reference), so they must stay importable at their module paths.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -95,12 +96,19 @@ def transitions_episode(
     the labels are the residuals of the nominal model along the loop, so the rows can
     be added to the training data (``bayesmpc refine``).
     """
-    from bayesmpc.case_studies.wwtp.case_study import nominal_step
     from bayesmpc.case_studies.wwtp.data import transitions
 
     config, traj, summary = _episode(name, models, config_dict, seed, run)
-    summary["transitions"] = transitions(traj, nominal_step(config.wwtp), run).to_dict("list")
+    summary["transitions"] = transitions(traj, _nominal_step(config.wwtp), run).to_dict("list")
     return summary
+
+
+@functools.lru_cache(maxsize=4)
+def _nominal_step(wwtp: Any) -> Any:
+    """The nominal model's step of plant settings ``wwtp``, built once per worker."""
+    from bayesmpc.case_studies.wwtp.case_study import nominal_step
+
+    return nominal_step(wwtp)
 
 
 # Dask pickles the default episode by reference: the package re-exports it under this name.
