@@ -152,45 +152,27 @@ class CovariancePropagation:
         from bayesmpc.control.compile import BufferedFunction, maybe_jit
 
         n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
+        # One SX stage (the learned model inlined), mapped over the horizon and, with
+        # ``jit``, compiled as a whole: the generated C loops over the stages, with no
+        # virtual-machine call per stage (2.4x faster for the case study's GP than a
+        # compiled learned model called from an MX map)
         zs = ca.SX.sym("z", self.mismatch.size1_in(0))
         mean_s, var_s = self.mismatch(zs)
-        learned = maybe_jit(
-            ca.Function("learned_terms", [zs], [mean_s, ca.vec(ca.jacobian(mean_s, zs)), var_s]),
-            jit,
-        )
-        # MX around the learned model keeps a compiled function a call (SX would inline it)
-        sym = ca.MX if jit else ca.SX
-        x, u, p = sym.sym("x", n), sym.sym("u", nu), sym.sym("p", npar)
+        learned = ca.Function("learned_terms", [zs], [mean_s, ca.jacobian(mean_s, zs), var_s])
+        x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
         z = self.feature_map(x, u)
         mean_d, jac_d, var_d = learned(z)
-        nd, nz = mean_d.numel(), z.numel()
-        J = ca.reshape(jac_d, nd, nz)
         B = ca.DM(self.B)
-        xs, us = ca.SX.sym("xs", n), ca.SX.sym("us", nu)
-        zx = ca.Function(
-            "dz",
-            [xs, us],
-            [ca.jacobian(self.feature_map(xs, us), xs), ca.jacobian(self.feature_map(xs, us), us)],
-        )
-        ps = ca.SX.sym("ps", npar)
-        fx = ca.Function(
-            "df",
-            [xs, us, ps],
-            [
-                ca.jacobian(self.nominal(xs, us, ps), xs),
-                ca.jacobian(self.nominal(xs, us, ps), us),
-                ca.jacobian(self.nominal(xs, us, ps), ps),
-            ],
-        )
-        Zx, Zu = zx(x, u)
-        Fx, Fu, Fp = fx(x, u, p)
-        A = Fx + B @ J @ Zx
+        f = self.nominal(x, u, p)
+        A = ca.jacobian(f, x) + B @ jac_d @ ca.jacobian(z, x)
         if self.K is not None:
-            A = A + (Fu + B @ J @ Zu) @ ca.DM(self.K)
+            A = A + (ca.jacobian(f, u) + B @ jac_d @ ca.jacobian(z, u)) @ ca.DM(self.K)
         stage = ca.Function(
-            "plan_stage", [x, u, p], [mean_d, jac_d, z, var_d, ca.vec(A), ca.vec(Fp)]
+            "plan_stage",
+            [x, u, p],
+            [mean_d, ca.vec(jac_d), z, var_d, ca.vec(A), ca.vec(ca.jacobian(f, p))],
         )
-        fn = BufferedFunction(stage.map(horizon))  # called on NumPy arrays, no DMs
+        fn = BufferedFunction(maybe_jit(stage.map(horizon), jit))  # NumPy in and out, no DMs
         object.__setattr__(self, key, fn)
         return fn
 
