@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtri
 
 from bayesmpc.control.coarse import check_stage_steps, coarsened, repeat_step
 from bayesmpc.control.hybrid import HybridModel
@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 def _quantiles(p: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
     """``(Φ⁻¹(p), Φ⁻¹(1 − (1 − p)/2))``, computed once per probability vector."""
     arr = np.array(p)
-    return norm.ppf(arr), norm.ppf(1 - (1 - arr) / 2)
+    return ndtri(arr), ndtri(1 - (1 - arr) / 2)
 
 
 EDGE_ALLOCATIONS = ("split", "per-edge")

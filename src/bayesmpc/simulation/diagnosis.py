@@ -19,7 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtr, ndtri
 
 PIT_BINS = 10
 COVERAGE_LEVELS = (0.9, 0.99)
@@ -114,7 +114,7 @@ def calibration_counts(z: np.ndarray) -> dict[str, Any]:
     [1, 0, 0, 0, 0, 2, 0, 0, 0, 1]
     """
     z = np.asarray(z, dtype=float).ravel()
-    counts, _ = np.histogram(norm.cdf(z), bins=PIT_BINS, range=(0.0, 1.0))
+    counts, _ = np.histogram(ndtr(z), bins=PIT_BINS, range=(0.0, 1.0))
     out: dict[str, Any] = {
         "n": int(z.size),
         "sum_z": float(z.sum()),
@@ -122,7 +122,7 @@ def calibration_counts(z: np.ndarray) -> dict[str, Any]:
         "pit_counts": counts.astype(int).tolist(),
     }
     for level in COVERAGE_LEVELS:
-        q = norm.ppf(0.5 + level / 2)
+        q = ndtri(0.5 + level / 2)
         tag = f"{round(100 * level)}"
         out[f"inside_{tag}"] = int(np.sum(np.abs(z) <= q))
         out[f"below_{tag}"] = int(np.sum(z < -q))

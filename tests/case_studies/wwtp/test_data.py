@@ -49,6 +49,8 @@ def test_label_recomputes_from_row(small_data):
 
 
 def test_dataset_is_deterministic(small_data, tmp_path):
+    # the fixture simulates its two runs in parallel (one process per CPU), this one
+    # in this process: the files must not depend on the number of workers
     assert (
         main(
             [
@@ -61,6 +63,8 @@ def test_dataset_is_deterministic(small_data, tmp_path):
                 "3",
                 "--seed",
                 "7",
+                "--workers",
+                "1",
                 "--quiet",
             ]
         )
@@ -76,6 +80,17 @@ def test_out_is_a_file(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["generate-data", "--out", str(f)])
     assert "not a directory" in capsys.readouterr().err
+
+
+def test_bad_workers(tmp_path, capsys):
+    from bayesmpc.case_studies.wwtp.data import generate_dataset
+
+    with pytest.raises(ValueError, match="workers"):
+        generate_dataset(WWTPSettings(), DataSettings(runs=1, days=1.0), seed=0, workers=0)
+    with pytest.raises(SystemExit) as exc:
+        main(["generate-data", "--out", str(tmp_path), "--workers", "0"])
+    assert exc.value.code == 2
+    assert "--workers" in capsys.readouterr().err
 
 
 def test_bad_data_settings():

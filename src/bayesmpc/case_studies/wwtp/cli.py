@@ -148,16 +148,17 @@ def _scheduler(value: str) -> str:
 
 def _cmd_generate_data(args: argparse.Namespace) -> int:
     from bayesmpc.case_studies.wwtp.config import load_config
-    from bayesmpc.case_studies.wwtp.data import generate_dataset, write_dataset
+    from bayesmpc.case_studies.wwtp.data import default_workers, generate_dataset, write_dataset
     from bayesmpc.rundir import run_lock
 
     cfg = load_config(args.config)
     data = cfg.data.replace(
         **{k: v for k, v in (("runs", args.runs), ("days", args.days)) if v is not None}
     )
+    workers = args.workers if args.workers is not None else default_workers(data.runs)
     with run_lock(args.out, "generate-data"):
         table, summary = generate_dataset(
-            cfg.wwtp, data, seed=args.seed, progress=not args.quiet, mpc=cfg.mpc
+            cfg.wwtp, data, seed=args.seed, progress=not args.quiet, mpc=cfg.mpc, workers=workers
         )
         write_dataset(args.out, table, summary)
     print(
@@ -378,6 +379,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_int_at_least(0), default=0, help="random seed (default 0)")
     p.add_argument("--runs", type=_int_at_least(1), default=None, help="number of runs (default 6)")
     p.add_argument("--days", type=_positive_float, default=None, help="days per run (default 70)")
+    p.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=None,
+        help="processes simulating the runs (default: one per CPU, at most one per run; "
+        "the data are the same for any number)",
+    )
     p.add_argument(
         "--config", type=_existing_file, default=None, help="TOML file overriding the defaults"
     )

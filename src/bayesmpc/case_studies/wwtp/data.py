@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -88,51 +90,96 @@ def transitions(traj: Trajectory, nominal: Any, run: int) -> pd.DataFrame:
     )
 
 
+def default_workers(runs: int) -> int:
+    """Worker processes for ``runs`` closed loops: one per CPU, at most one per run."""
+    return max(1, min(runs, os.cpu_count() or 1))
+
+
+# The controller of a worker process, built once per settings (the nominal MPC takes
+# about a second to build; its solves carry nothing from one run to the next)
+_CONTROLLERS: dict[str, Any] = {}
+
+
+def simulate_run(
+    wwtp: WWTPSettings, data: DataSettings, mpc: MPCSettings, seed: int, run: int
+) -> tuple[pd.DataFrame, np.ndarray, int]:
+    """Data-generating closed loop ``run``: (transitions, solve times in ms, failures).
+
+    Depends only on its arguments (the controller is reset before the run), so runs
+    can be simulated in any order and in any process.
+    """
+    key = repr((wwtp, data, mpc))
+    if key not in _CONTROLLERS:
+        _CONTROLLERS.clear()
+        _CONTROLLERS[key] = (
+            nominal_mpc(wwtp, data.horizon, solver=data.solver, mpc=mpc),
+            nominal_step(wwtp),
+            plant_step(wwtp),
+        )
+    controller, f, plant = _CONTROLLERS[key]
+    steps = round(data.days / wwtp.dt)
+    real = run_realization(wwtp, seed, run)
+    controller.set_reference(real["x_ref"], np.array(wwtp.u_ref))
+    controller.reset()
+    noise = gaussian_noise(real["noise_seed"], steps, np.array(wwtp.noise_std))
+    influent = real["influent"]
+    traj = simulate(
+        plant,
+        controller,
+        np.array(wwtp.x0),
+        steps,
+        wwtp.dt,
+        disturbance=lambda t: np.array([influent(t)]),
+        noise=noise,
+        state_min=np.zeros(2),
+        names=NAMES,
+    )
+    return transitions(traj, f, run), traj.solve_time_s * 1e3, traj.failures
+
+
 def generate_dataset(
     wwtp: WWTPSettings,
     data: DataSettings,
     seed: int,
     progress: bool = True,
     mpc: MPCSettings = MPC_SETTINGS,
+    workers: int = 1,
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Simulate the data-generating closed loops; returns (transitions table, summary).
 
     The nominal MPC takes its weights, bounds, scales and solver options from ``mpc``
-    (the ``[mpc]`` section) and its horizon and solver from ``data``.
+    (the ``[mpc]`` section) and its horizon and solver from ``data``. ``workers > 1``
+    simulates the runs in that many processes; the table is the same for any number.
     """
-    steps = round(data.days / wwtp.dt)
-    f = nominal_step(wwtp)
-    plant = plant_step(wwtp)
-    controller = nominal_mpc(wwtp, data.horizon, solver=data.solver, mpc=mpc)
-    frames, solve_ms, failures = [], [], 0
+    workers = check_int("workers", workers, minimum=1)
     tic = time.perf_counter()
-    for run in tqdm(range(data.runs), desc="generate-data", unit="run", disable=not progress):
-        real = run_realization(wwtp, seed, run)
-        controller.set_reference(real["x_ref"], np.array(wwtp.u_ref))
-        controller.reset()
-        noise = gaussian_noise(real["noise_seed"], steps, np.array(wwtp.noise_std))
-        influent = real["influent"]
-        traj = simulate(
-            plant,
-            controller,
-            np.array(wwtp.x0),
-            steps,
-            wwtp.dt,
-            disturbance=lambda t, inf=influent: np.array([inf(t)]),
-            noise=noise,
-            state_min=np.zeros(2),
-            names=NAMES,
-        )
-        solve_ms.append(traj.solve_time_s * 1e3)
-        failures += traj.failures
-        frames.append(transitions(traj, f, run))
-    table = pd.concat(frames, ignore_index=True)
+    bar = tqdm(total=data.runs, desc="generate-data", unit="run", disable=not progress)
+    results: dict[int, tuple[pd.DataFrame, np.ndarray, int]] = {}
+    if workers == 1 or data.runs == 1:
+        for run in range(data.runs):
+            results[run] = simulate_run(wwtp, data, mpc, seed, run)
+            bar.update()
+    else:
+        with ProcessPoolExecutor(
+            max_workers=min(workers, data.runs), mp_context=get_context("spawn")
+        ) as pool:
+            futures = {
+                pool.submit(simulate_run, wwtp, data, mpc, seed, run): run
+                for run in range(data.runs)
+            }
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                bar.update()
+    bar.close()
+    ordered = [results[run] for run in range(data.runs)]
+    table = pd.concat([r[0] for r in ordered], ignore_index=True)
+    failures = sum(r[2] for r in ordered)
     rng = np.random.default_rng([seed, 10_000])
     n_test = round(data.test_fraction * len(table))
     split = np.full(len(table), "train", dtype=object)
     split[rng.permutation(len(table))[:n_test]] = "test"
     table["split"] = split
-    solve = np.concatenate(solve_ms)
+    solve = np.concatenate([r[1] for r in ordered])
     summary = {
         "bayesmpc_version": __version__,
         "seed": seed,

@@ -154,9 +154,16 @@ def check_foreign(runner: StageRunner) -> None:
 
 # -- stage bodies ---------------------------------------------------------------------------
 def _data_stage(out: Path, cfg: CaseStudyConfig, seed: int, progress: bool) -> None:
-    from bayesmpc.case_studies.wwtp.data import generate_dataset, write_dataset
+    from bayesmpc.case_studies.wwtp.data import default_workers, generate_dataset, write_dataset
 
-    table, summary = generate_dataset(cfg.wwtp, cfg.data, seed=seed, progress=progress, mpc=cfg.mpc)
+    table, summary = generate_dataset(
+        cfg.wwtp,
+        cfg.data,
+        seed=seed,
+        progress=progress,
+        mpc=cfg.mpc,
+        workers=default_workers(cfg.data.runs),  # the same data for any number of workers
+    )
     write_dataset(out, table, summary)
 
 
