@@ -150,6 +150,8 @@ def save_figure(fig: Figure, stem: str | os.PathLike) -> list[Path]:
         buf = io.BytesIO()
         with plt.rc_context(STYLE):
             fig.savefig(buf, format=fmt)
+        # the layout (in points, so the same at any dpi) is solved once, for the PNG
+        fig.set_layout_engine("none")
         path = stem.with_suffix(f".{fmt}")
         atomic_write_bytes(path, buf.getvalue())
         paths.append(path)
