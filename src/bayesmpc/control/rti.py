@@ -295,32 +295,39 @@ class RTISolver:
         self._g_pos[con_order] = np.arange(self.n_g + n_e)
         self._g_pos_g = self._g_pos[: self.n_g]
 
-        # the QP in v-space, as SX functions of (v̄, p)
-        V = ca.SX.sym("v", n_v)
-        wv = V[self._pos_w.tolist()]
-        gv = ca.substitute(g, w, wv)
-        extra_v = V[pos[self.n_w :].tolist()] if n_e else ca.SX(0, 1)
-        # w[j] - copy for coupling copies (the copy is the next stage's state), and
-        # copy - w[s_N] for the terminal slack (w[s_N] is the next stage's state)
-        sign = ca.DM(np.where(np.arange(n_e) < n_term, -1.0, 1.0))
-        rows_extra = sign * (wv[copy_of.tolist()] - extra_v) if n_e else ca.SX(0, 1)
-        g_all = ca.vertcat(gv, rows_extra)[con_order.tolist()]
-        grad_w = ca.gradient(f, w)
-        grad_v = ca.SX.zeros(n_v)
-        grad_v[self._pos_w.tolist()] = ca.substitute(grad_w, w, wv)
-        # Hessian in v-space: couplings moved onto the copies of the earlier stage
-        Hv = ca.SX(n_v, n_v)
-        Hs = ca.substitute(H, w, wv)
-        r_idx, c_idx = H.sparsity().get_triplet()
-        stage = _stage_blocks(layout)[0] if structured else None
-        for nz, (i, j) in enumerate(zip(r_idx, c_idx, strict=True)):
-            a, b = int(i), int(j)
-            if stage is not None and stage[a] != stage[b]:
-                if stage[a] < stage[b]:
-                    a = self.n_w + coupling[a]
-                else:
-                    b = self.n_w + coupling[b]
-            Hv[int(pos[a]), int(pos[b])] = Hs.nz[nz]
+        # the QP in v-space, as SX functions of (v̄, p); without a reordering (every
+        # plugin but HPIPM) v is w itself and nothing is substituted, which saves most of
+        # the build time of a large NLP (an exact GP inlined in every stage)
+        reordered = bool(n_e) or not np.array_equal(var_order, np.arange(self.n_w))
+        reordered = reordered or not np.array_equal(con_order, np.arange(self.n_g))
+        if not reordered:
+            V, g_all, grad_v, Hv = w, g, ca.gradient(f, w), H
+        else:
+            V = ca.SX.sym("v", n_v)
+            wv = V[self._pos_w.tolist()]
+            gv = ca.substitute(g, w, wv)
+            extra_v = V[pos[self.n_w :].tolist()] if n_e else ca.SX(0, 1)
+            # w[j] - copy for coupling copies (the copy is the next stage's state), and
+            # copy - w[s_N] for the terminal slack (w[s_N] is the next stage's state)
+            sign = ca.DM(np.where(np.arange(n_e) < n_term, -1.0, 1.0))
+            rows_extra = sign * (wv[copy_of.tolist()] - extra_v) if n_e else ca.SX(0, 1)
+            g_all = ca.vertcat(gv, rows_extra)[con_order.tolist()]
+            grad_w = ca.gradient(f, w)
+            grad_v = ca.SX.zeros(n_v)
+            grad_v[self._pos_w.tolist()] = ca.substitute(grad_w, w, wv)
+            # Hessian in v-space: couplings moved onto the copies of the earlier stage
+            Hv = ca.SX(n_v, n_v)
+            Hs = ca.substitute(H, w, wv)
+            r_idx, c_idx = H.sparsity().get_triplet()
+            stage = _stage_blocks(layout)[0] if structured else None
+            for nz, (i, j) in enumerate(zip(r_idx, c_idx, strict=True)):
+                a, b = int(i), int(j)
+                if stage is not None and stage[a] != stage[b]:
+                    if stage[a] < stage[b]:
+                        a = self.n_w + coupling[a]
+                    else:
+                        b = self.n_w + coupling[b]
+                Hv[int(pos[a]), int(pos[b])] = Hs.nz[nz]
         J = ca.jacobian(g_all, V)
         self._qp_sp = {"h": Hv.sparsity(), "a": J.sparsity()}
         opts = {"print_time": False, "error_on_fail": False}
@@ -338,8 +345,8 @@ class RTISolver:
             self._qp = ca.conic(f"{name}_qp", qp_solver, self._qp_sp, opts)
         except RuntimeError as exc:
             raise ValueError(f"QP solver {qp_solver!r} rejected the problem: {exc}") from exc
-        P = ca.SX.sym("p", self.n_p)
-        Hp = ca.substitute(Hv, p, P)
+        P = ca.SX.sym("p", self.n_p) if reordered else p
+        Hp = ca.substitute(Hv, p, P) if reordered else Hv
         if self.hessian_constant:
             H0 = ca.DM(ca.Function("H", [V, P], [Hp])(0, 0))
             # the QP's objective is scaled to a unit Hessian, so that the QP solvers'
@@ -352,8 +359,11 @@ class RTISolver:
             self._H = None
         # one call gives the QP at v̄ (bounds shifted by v̄, scaled gradient, Jacobian),
         # the objective and the constraint violation of v̄ itself
-        fv = ca.substitute(f, w, wv)
-        g_p, J_p, grad_p, f_p = ca.substitute([g_all, J, grad_v, fv], [p], [P])
+        if reordered:
+            fv = ca.substitute(f, w, V[self._pos_w.tolist()])
+            g_p, J_p, grad_p, f_p = ca.substitute([g_all, J, grad_v, fv], [p], [P])
+        else:
+            g_p, J_p, grad_p, f_p = g_all, J, grad_v, f
         n_a = self.n_g + n_e
         LBA, UBA = ca.SX.sym("lbg", n_a), ca.SX.sym("ubg", n_a)
         LBV, UBV = ca.SX.sym("lbx", n_v), ca.SX.sym("ubx", n_v)
