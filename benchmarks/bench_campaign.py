@@ -123,6 +123,12 @@ def measure(
         "median_step_ms": {
             c: r["step_time_ms"]["median_of_medians"] for c, r in summary["results"].items()
         },
+        # steps on which the controller's solver failed (after any IPOPT fallback) and
+        # the pooled step violation rate, per controller
+        "failed_steps": {c: r["failures"] for c, r in summary["results"].items()},
+        "step_violation_rate": {
+            c: r["step_violation_rate"]["estimate"] for c, r in summary["results"].items()
+        },
         "loadavg_1min_before": load_before[0],
         "loadavg_1min_after": os.getloadavg()[0],
     }
