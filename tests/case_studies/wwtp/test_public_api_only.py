@@ -40,13 +40,23 @@ NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
         ("bayesmpc.report.figures", "styled_figure"),
         ("bayesmpc.report.figures", "tradeoff_figure"),
         ("bayesmpc.report.timing_figure", "save_timing_figure"),
+        # re-exported by the case study's campaign package for its callers; found when
+        # the check learned that a subpackage's own namespace is internal too
+        ("bayesmpc.montecarlo", "MAX_ROUNDS"),
+        ("bayesmpc.montecarlo", "TASK_RETRIES"),
+        ("bayesmpc.montecarlo", "WORKER_ENV"),
+        ("bayesmpc.montecarlo", "RunLog"),
+        ("bayesmpc.montecarlo", "finished_runs"),
+        ("bayesmpc.montecarlo", "open_client"),
+        ("bayesmpc.montecarlo", "run_task"),
     }
 )
 
 
 def _is_internal(module: str) -> bool:
+    """``bayesmpc.<subpackage>`` and its modules (a subpackage's namespace is internal)."""
     parts = module.split(".")
-    return len(parts) >= 3 and parts[0] == "bayesmpc" and parts[1] in INTERNAL
+    return len(parts) >= 2 and parts[0] == "bayesmpc" and parts[1] in INTERNAL
 
 
 def internal_imports(root: Path) -> set[tuple[str, str, str]]:
@@ -63,11 +73,7 @@ def internal_imports(root: Path) -> set[tuple[str, str, str]]:
                         (where, f"bayesmpc.{a.name}", "*") for a in node.names if a.name in INTERNAL
                     }
             elif isinstance(node, ast.Import):
-                found |= {
-                    (where, a.name, "*")
-                    for a in node.names
-                    if _is_internal(a.name) or a.name in {f"bayesmpc.{p}" for p in INTERNAL}
-                }
+                found |= {(where, a.name, "*") for a in node.names if _is_internal(a.name)}
     return found
 
 
@@ -94,10 +100,14 @@ def test_the_checker_sees_every_import_form(tmp_path: Path) -> None:
         "from bayesmpc import control, MPC\n"
         "def f():\n    from bayesmpc.report.figures import save_figure\n"
         "from bayesmpc.io import write_json\n"
+        "from bayesmpc.montecarlo import RunLog\n"
+        "import bayesmpc.simulation\n"
     )
     assert internal_imports(tmp_path) == {
         ("a.py", "bayesmpc.control.mpc", "*"),
         ("a.py", "bayesmpc.learning.gp", "ExactGP"),
         ("a.py", "bayesmpc.control", "*"),
         ("a.py", "bayesmpc.report.figures", "save_figure"),
+        ("a.py", "bayesmpc.montecarlo", "RunLog"),
+        ("a.py", "bayesmpc.simulation", "*"),
     }

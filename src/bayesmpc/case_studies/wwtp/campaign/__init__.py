@@ -61,18 +61,15 @@ from bayesmpc.case_studies.wwtp.campaign.summary import (
     format_summary,
     summarize_controller,
 )
+from bayesmpc import clopper_pearson_interval, proportion, read_runs, wilson_interval
 from bayesmpc.montecarlo import (
     MAX_ROUNDS,
     TASK_RETRIES,
     WORKER_ENV,
     RunLog,
-    clopper_pearson_interval,
     finished_runs,
     open_client,
-    proportion,
-    read_runs,
     run_task,
-    wilson_interval,
 )
 
 __all__ = [
