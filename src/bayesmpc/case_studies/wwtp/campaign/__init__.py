@@ -28,6 +28,7 @@ The modules, one concept each:
 
 from __future__ import annotations
 
+from bayesmpc import clopper_pearson_interval, proportion, read_runs, wilson_interval
 from bayesmpc.case_studies.wwtp.campaign.constants import (
     CAMPAIGN_DIR,
     CONFIDENCE,
@@ -61,7 +62,6 @@ from bayesmpc.case_studies.wwtp.campaign.summary import (
     format_summary,
     summarize_controller,
 )
-from bayesmpc import clopper_pearson_interval, proportion, read_runs, wilson_interval
 from bayesmpc.montecarlo import (
     MAX_ROUNDS,
     TASK_RETRIES,
