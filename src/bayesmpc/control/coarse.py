@@ -110,6 +110,21 @@ def scaled_mismatch(mismatch: ca.Function, m: int) -> ca.Function:
     )
 
 
+def scaled_batch(batch, m: int):
+    """:func:`scaled_mismatch` of a batched mismatch (``mismatch_batch``), or None."""
+    if batch is None:
+        return None
+
+    def scaled(Z):
+        terms = batch(Z)
+        if terms is None:
+            return None
+        mean, jac, var = terms
+        return m * mean, m * jac, m**2 * var
+
+    return scaled
+
+
 def coarsened(model: M, m: int) -> M:
     """A hybrid model or its propagation over one coarse stage of ``m`` intervals.
 
@@ -126,6 +141,7 @@ def coarsened(model: M, m: int) -> M:
         nominal=repeat_step(model.nominal, m),  # type: ignore[attr-defined]
         mismatch=scaled_mismatch(model.mismatch, m),  # type: ignore[attr-defined]
         sigma_w=m * np.asarray(model.sigma_w, dtype=float),  # type: ignore[attr-defined]
+        mismatch_batch=scaled_batch(model.mismatch_batch, m),  # type: ignore[attr-defined]
     )
 
 

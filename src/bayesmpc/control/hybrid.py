@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -39,6 +40,10 @@ class HybridModel:
     corrections) and a latent variance (those units squared); ``feature_map(x, u)``
     builds the features; ``sigma_w`` is the diagonal of Σ^w (process-noise variances in
     the mismatch space, units squared). ``B`` (nx × nd) maps the mismatch to the states.
+    ``mismatch_batch`` (optional, e.g. :meth:`IndependentOutputs.casadi_batch`) gives
+    the same mean, its Jacobian and the variance at many feature columns at once, as
+    matrix operations: the MPC then evaluates the learned terms along its plan with it
+    (much faster for an exact GP of hundreds of points); it may return ``None``.
 
     Example
     -------
@@ -61,6 +66,7 @@ class HybridModel:
     B: np.ndarray
     sigma_w: np.ndarray
     feature_map: ca.Function
+    mismatch_batch: Callable[[ca.MX], tuple[ca.MX, ca.MX, ca.MX] | None] | None = None
 
     def __post_init__(self) -> None:
         nx, nu = self.nominal.size1_in(0), self.nominal.size1_in(1)
@@ -158,4 +164,5 @@ class HybridModel:
             sigma_w=self.sigma_w,
             feature_map=self.feature_map,
             K=K,
+            mismatch_batch=self.mismatch_batch,
         )

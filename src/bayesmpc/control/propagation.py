@@ -23,6 +23,7 @@ add (:meth:`CovariancePropagation.rollout_from_terms`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -86,6 +87,7 @@ class CovariancePropagation:
     feature_map: ca.Function
     K: np.ndarray | None = None
     variance_floor: float = 1e-9
+    mismatch_batch: Callable[[ca.MX], tuple[ca.MX, ca.MX, ca.MX] | None] | None = None
 
     @property
     def nx(self) -> int:
@@ -172,9 +174,41 @@ class CovariancePropagation:
             [x, u, p],
             [mean_d, ca.vec(jac_d), z, var_d, ca.vec(A), ca.vec(ca.jacobian(f, p))],
         )
-        fn = BufferedFunction(maybe_jit(stage.map(horizon), jit))  # NumPy in and out, no DMs
+        mapped = self._batched_plan_terms(horizon) or stage.map(horizon)
+        fn = BufferedFunction(maybe_jit(mapped, jit))  # NumPy in and out, no DMs
         object.__setattr__(self, key, fn)
         return fn
+
+    def _batched_plan_terms(self, horizon: int) -> ca.Function | None:
+        """:meth:`plan_terms` with the learned terms from :attr:`mismatch_batch` (matrix
+        operations over all stages at once) and the nominal Jacobians mapped per stage;
+        None without a batched mismatch."""
+        if self.mismatch_batch is None:
+            return None
+        n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
+        X, U = ca.MX.sym("X", n, horizon), ca.MX.sym("U", nu, horizon)
+        P = ca.MX.sym("P", npar, horizon)
+        x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+        z = self.feature_map(x, u)
+        features = ca.Function("plan_features", [x, u], [z])
+        Z = features.map(horizon)(X, U)
+        terms = self.mismatch_batch(Z)
+        if terms is None:
+            return None
+        mean_d, jac_d, var_d = terms
+        nd, nz = self.B.shape[1], z.numel()
+        jac = ca.SX.sym("jac", nd * nz)
+        J = ca.reshape(jac, nd, nz)
+        B = ca.DM(self.B)
+        f = self.nominal(x, u, p)
+        A = ca.jacobian(f, x) + B @ J @ ca.jacobian(z, x)
+        if self.K is not None:
+            A = A + (ca.jacobian(f, u) + B @ J @ ca.jacobian(z, u)) @ ca.DM(self.K)
+        rest = ca.Function("plan_jacobians", [x, u, p, jac], [ca.vec(A), ca.vec(ca.jacobian(f, p))])
+        A_all, E_all = rest.map(horizon)(X, U, P, jac_d)
+        return ca.Function(
+            f"plan_terms_batch_{horizon}", [X, U, P], [mean_d, jac_d, Z, var_d, A_all, E_all]
+        )
 
     def rollout_function(self, horizon: int, n_params: int = 0) -> BufferedFunction:
         """The covariance recursion along a plan from its per-stage terms, built once.

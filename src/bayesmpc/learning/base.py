@@ -139,6 +139,18 @@ class Regressor(abc.ABC):
             )
         return self._casadi_cache[include_noise]
 
+    def casadi_batch(self, Z: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX] | None:
+        """Latent mean (1, N), its gradient (d, N) and latent variance (1, N) at the N
+        columns of ``Z`` (d, N, original units), as dense matrix operations on MX.
+
+        Equal to :meth:`to_casadi` and its Jacobian column by column, for models whose
+        prediction is a few matrix products (an exact GP: the kernel matrix against the
+        training points, O(n N) memory, where the SX expression of :meth:`to_casadi`
+        spells out O(n²) scalar operations per column). ``None`` (the default): the
+        model has no batched form; the caller uses :meth:`to_casadi`.
+        """
+        return None
+
     def summary(self) -> dict[str, Any]:
         """JSON-ready description of the fitted model (hyperparameters, sizes)."""
         self._require_fitted()

@@ -546,6 +546,35 @@ class ExactGP(_GPBase):
         w = ca.mtimes(lower_triangular_dm(self._L_inv), k)
         return ca.dot(k, ca.DM(self._alpha)), self._sf2 - ca.dot(w, w)
 
+    def casadi_batch(self, Z: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX]:
+        """See :meth:`Regressor.casadi_batch`: the kernel matrix between the training
+        points and the columns of ``Z``, then ``αᵀK``, ``σ_f² − ‖L⁻¹K‖²`` column-wise
+        and the mean's gradient ``diag(1/ℓ) (Pᵀ(α ∘ K) − S ∘ μ)`` (``P``, ``S``: points
+        and columns scaled by the length scales)."""
+        self._require_fitted()
+        assert self._x_scaler is not None and self._y_scaler is not None
+        d, N = Z.shape
+        ell = np.asarray(self._lengthscales, dtype=float)
+        mu, sd = np.asarray(self._x_scaler.mean), np.asarray(self._x_scaler.scale)
+        S = ca.mtimes(ca.DM(np.diag(1.0 / (sd * ell))), Z - ca.repmat(ca.DM(mu), 1, N))
+        P = self._X_train / ell
+        n = P.shape[0]
+        r2 = (
+            ca.repmat(ca.DM(np.sum(P * P, axis=1)), 1, N)
+            + ca.repmat(ca.sum1(S * S), n, 1)
+            - 2.0 * ca.mtimes(ca.DM(P), S)
+        )
+        K = self._sf2 * ca.exp(-0.5 * ca.fmax(r2, 0.0))
+        alpha = ca.DM(self._alpha)
+        mean = ca.mtimes(alpha.T, K)
+        W = ca.mtimes(lower_triangular_dm(self._L_inv), K)
+        var = ca.fmax(self._sf2 - ca.sum1(W * W), VARIANCE_FLOOR * self._sf2)
+        AK = K * ca.repmat(alpha, 1, N)
+        grad = ca.mtimes(ca.DM(P.T), AK) - S * ca.repmat(mean, d, 1)
+        ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
+        grad = ca.mtimes(ca.DM(np.diag(ys / (sd * ell))), grad)
+        return mean * ys + ym, grad, var * (ys * ys)
+
     def _summary(self) -> dict[str, Any]:
         return {
             **self._common_summary(),

@@ -137,6 +137,22 @@ class IndependentOutputs:
             )
         return self._casadi[key]
 
+    def casadi_batch(self, Z: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX] | None:
+        """Batched :meth:`to_casadi` and its Jacobian at the N columns of ``Z`` (d, N).
+
+        Returns the means (n_outputs, N), the Jacobians (n_outputs·d, N: column k is
+        the column-major (n_outputs × d) Jacobian at ``Z[:, k]``) and the latent
+        variances (n_outputs, N), or ``None`` unless every output's model has a
+        batched form (:meth:`Regressor.casadi_batch`). No data-support inflation.
+        """
+        parts = [m.casadi_batch(Z) for m in self.models]
+        if any(part is None for part in parts):
+            return None
+        means = ca.vertcat(*[part[0] for part in parts])
+        grads = [part[1] for part in parts]
+        jac = ca.vertcat(*[g[j, :] for j in range(Z.shape[0]) for g in grads])
+        return means, jac, ca.vertcat(*[part[2] for part in parts])
+
     def save(self, directory: str | os.PathLike) -> None:
         """Write one artifact per output plus ``model.json`` (the manifest) into ``directory``.
 
