@@ -12,8 +12,10 @@ from bayesmpc import (
     MPCSettings,
     SolverSettings,
     TrackingOCP,
+    Trajectory,
     discretize,
     reference_integrator,
+    simulate,
 )
 from bayesmpc.case_studies.wwtp.plant import (
     INPUTS,
@@ -66,6 +68,35 @@ def plant_model_step(settings: WWTPSettings) -> ca.Function:
 def plant_step(settings: WWTPSettings) -> ca.Function:
     """True Contois plant integrated by CVODES over one sampling interval."""
     return reference_integrator(contois_plant(settings.plant), settings.dt)
+
+
+def simulate_plant(
+    settings: WWTPSettings,
+    controller,
+    influent,
+    noise: np.ndarray,
+    steps: int,
+    plant: ca.Function | None = None,
+    **kwargs,
+) -> Trajectory:
+    """``steps`` closed-loop steps of ``controller`` on the noisy Contois plant from ``x0``.
+
+    ``influent(t)`` is S_f (mg/L) at time t (d), ``noise`` the (steps, 2) additive
+    process noise (mg/L); ``plant`` the plant step (default :func:`plant_step`, built
+    anew); states are clipped at zero. ``kwargs`` go to :func:`bayesmpc.simulate`.
+    """
+    return simulate(
+        plant if plant is not None else plant_step(settings),
+        controller,
+        np.array(settings.x0),
+        steps,
+        settings.dt,
+        disturbance=lambda t: np.array([influent(t)]),
+        noise=noise,
+        state_min=np.zeros(2),
+        names=NAMES,
+        **kwargs,
+    )
 
 
 def band_bounds(settings: WWTPSettings):

@@ -32,7 +32,6 @@ from bayesmpc import (
     known_kinds,
     linearize,
     lqr_gain,
-    simulate,
     standardized_errors,
     state_features,
 )
@@ -42,7 +41,7 @@ from bayesmpc.case_studies.wwtp.case_study import (
     band_bounds,
     nominal_step,
     plant_model_step,
-    plant_step,
+    simulate_plant,
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings, funnel_bounds
 from bayesmpc.case_studies.wwtp.train import load_models
@@ -344,16 +343,12 @@ def run_episode(
         controller.disturbance.set_signal(influent)
     controller.reset()
     tic = time.perf_counter()
-    traj = simulate(
-        plant_step(wwtp),
+    traj = simulate_plant(
+        wwtp,
         controller,
-        np.array(wwtp.x0),
+        influent,
+        noise,
         steps,
-        wwtp.dt,
-        disturbance=lambda t: np.array([influent(t)]),
-        noise=noise,
-        state_min=np.zeros(2),
-        names=NAMES,
         metadata={"controller": name, "seed": seed, "run": run},
         progress=progress,
     )

@@ -20,15 +20,14 @@ from bayesmpc import (
     __version__,
     gaussian_noise,
     read_json,
-    simulate,
     write_json,
 )
 from bayesmpc.case_studies.wwtp.case_study import (
     MPC_SETTINGS,
-    NAMES,
     nominal_mpc,
     nominal_step,
     plant_step,
+    simulate_plant,
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings
 from bayesmpc.control.solvers import SOLVERS
@@ -122,18 +121,7 @@ def simulate_run(
     controller.set_reference(real["x_ref"], np.array(wwtp.u_ref))
     controller.reset()
     noise = gaussian_noise(real["noise_seed"], steps, np.array(wwtp.noise_std))
-    influent = real["influent"]
-    traj = simulate(
-        plant,
-        controller,
-        np.array(wwtp.x0),
-        steps,
-        wwtp.dt,
-        disturbance=lambda t: np.array([influent(t)]),
-        noise=noise,
-        state_min=np.zeros(2),
-        names=NAMES,
-    )
+    traj = simulate_plant(wwtp, controller, real["influent"], noise, steps, plant=plant)
     return transitions(traj, f, run), traj.solve_time_s * 1e3, traj.failures
 
 
