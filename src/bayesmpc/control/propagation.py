@@ -153,62 +153,59 @@ class CovariancePropagation:
             return cached
         from bayesmpc.control.compile import BufferedFunction, maybe_jit
 
-        n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
-        # One SX stage (the learned model inlined), mapped over the horizon and, with
-        # ``jit``, compiled as a whole: the generated C loops over the stages, with no
-        # virtual-machine call per stage (2.4x faster for the case study's GP than a
-        # compiled learned model called from an MX map)
-        zs = ca.SX.sym("z", self.mismatch.size1_in(0))
-        mean_s, var_s = self.mismatch(zs)
-        learned = ca.Function("learned_terms", [zs], [mean_s, ca.jacobian(mean_s, zs), var_s])
-        x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
-        z = self.feature_map(x, u)
-        mean_d, jac_d, var_d = learned(z)
-        B = ca.DM(self.B)
-        f = self.nominal(x, u, p)
-        A = ca.jacobian(f, x) + B @ jac_d @ ca.jacobian(z, x)
-        if self.K is not None:
-            A = A + (ca.jacobian(f, u) + B @ jac_d @ ca.jacobian(z, u)) @ ca.DM(self.K)
-        stage = ca.Function(
-            "plan_stage",
-            [x, u, p],
-            [mean_d, ca.vec(jac_d), z, var_d, ca.vec(A), ca.vec(ca.jacobian(f, p))],
-        )
-        mapped = self._batched_plan_terms(horizon) or stage.map(horizon)
-        fn = BufferedFunction(maybe_jit(mapped, jit))  # NumPy in and out, no DMs
+        fn = BufferedFunction(maybe_jit(self._mapped_plan_terms(horizon), jit))  # NumPy I/O
         object.__setattr__(self, key, fn)
         return fn
 
-    def _batched_plan_terms(self, horizon: int) -> ca.Function | None:
-        """:meth:`plan_terms` with the learned terms from :attr:`mismatch_batch` (matrix
-        operations over all stages at once) and the nominal Jacobians mapped per stage;
-        None without a batched mismatch."""
-        if self.mismatch_batch is None:
-            return None
-        n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
-        X, U = ca.MX.sym("X", n, horizon), ca.MX.sym("U", nu, horizon)
-        P = ca.MX.sym("P", npar, horizon)
-        x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
-        z = self.feature_map(x, u)
-        features = ca.Function("plan_features", [x, u], [z])
-        Z = features.map(horizon)(X, U)
-        terms = self.mismatch_batch(Z)
-        if terms is None:
-            return None
-        mean_d, jac_d, var_d = terms
-        nd, nz = self.B.shape[1], z.numel()
-        jac = ca.SX.sym("jac", nd * nz)
-        J = ca.reshape(jac, nd, nz)
-        B = ca.DM(self.B)
-        f = self.nominal(x, u, p)
+    def _stage_jacobians(self, x: ca.SX, u: ca.SX, p: ca.SX, J: ca.SX) -> tuple[ca.SX, ca.SX]:
+        """``vec A`` (closed-loop state Jacobian, with ``K``) and ``vec ∂f/∂p`` of one
+        stage, for a learned-mean Jacobian ``J`` (nd × nz) with respect to the features."""
+        z, f, B = self.feature_map(x, u), self.nominal(x, u, p), ca.DM(self.B)
         A = ca.jacobian(f, x) + B @ J @ ca.jacobian(z, x)
         if self.K is not None:
             A = A + (ca.jacobian(f, u) + B @ J @ ca.jacobian(z, u)) @ ca.DM(self.K)
-        rest = ca.Function("plan_jacobians", [x, u, p, jac], [ca.vec(A), ca.vec(ca.jacobian(f, p))])
-        A_all, E_all = rest.map(horizon)(X, U, P, jac_d)
-        return ca.Function(
-            f"plan_terms_batch_{horizon}", [X, U, P], [mean_d, jac_d, Z, var_d, A_all, E_all]
+        return ca.vec(A), ca.vec(ca.jacobian(f, p))
+
+    def _mapped_plan_terms(self, horizon: int) -> ca.Function:
+        """The function of :meth:`plan_terms`, before compilation.
+
+        With :attr:`mismatch_batch` the learned terms are its matrix operations over all
+        stages at once and only the nominal Jacobians are mapped per stage. Otherwise one
+        SX stage (the learned model inlined) is mapped, so that a compiled version loops
+        over the stages in C with no virtual-machine call per stage (2.4x faster for the
+        case study's GP than a compiled learned model called from an MX map).
+        """
+        n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
+        x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+        z = self.feature_map(x, u)
+        nd, nz = self.B.shape[1], z.numel()
+        if self.mismatch_batch is not None:
+            X, U = ca.MX.sym("X", n, horizon), ca.MX.sym("U", nu, horizon)
+            P = ca.MX.sym("P", npar, horizon)
+            Z = ca.Function("plan_features", [x, u], [z]).map(horizon)(X, U)
+            terms = self.mismatch_batch(Z)
+            if terms is not None:
+                mean_d, jac_d, var_d = terms
+                jac = ca.SX.sym("jac", nd * nz)
+                rest = ca.Function(
+                    "plan_jacobians",
+                    [x, u, p, jac],
+                    self._stage_jacobians(x, u, p, ca.reshape(jac, nd, nz)),
+                )
+                A, E = rest.map(horizon)(X, U, P, jac_d)
+                return ca.Function(
+                    f"plan_terms_batch_{horizon}", [X, U, P], [mean_d, jac_d, Z, var_d, A, E]
+                )
+        zs = ca.SX.sym("z", nz)
+        mean_s, var_s = self.mismatch(zs)
+        learned = ca.Function("learned_terms", [zs], [mean_s, ca.jacobian(mean_s, zs), var_s])
+        mean_d, jac_d, var_d = learned(z)
+        stage = ca.Function(
+            "plan_stage",
+            [x, u, p],
+            [mean_d, ca.vec(jac_d), z, var_d, *self._stage_jacobians(x, u, p, jac_d)],
         )
+        return stage.map(horizon)
 
     def rollout_function(self, horizon: int, n_params: int = 0) -> BufferedFunction:
         """The covariance recursion along a plan from its per-stage terms, built once.
