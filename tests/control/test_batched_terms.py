@@ -101,3 +101,17 @@ def test_batched_plan_terms_equal_the_per_stage_ones(gp_bundle, multiplicity) ->
     assert "batch" in props[1].plan_terms(N).function.name()
     for got, want in zip(batched, reference, strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-10)
+
+
+def test_mismatch_batch_must_be_callable(gp_bundle) -> None:
+    with pytest.raises(TypeError, match="mismatch_batch must be a callable"):
+        HybridModel(
+            nominal=ca.Function(
+                "f", [ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("p")], [ca.SX.zeros(2)]
+            ),
+            mismatch=gp_bundle.to_casadi(),
+            B=np.eye(2),
+            sigma_w=np.ones(2),
+            feature_map=state_features(2, 1),
+            mismatch_batch="batched",
+        )

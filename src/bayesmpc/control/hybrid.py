@@ -83,6 +83,11 @@ class HybridModel:
             raise ValueError("feature_map output size must match the mismatch model's input size")
         if self.feature_map.size1_in(0) != nx or self.feature_map.size1_in(1) != nu:
             raise ValueError("feature_map must take (x, u) of the nominal model's sizes")
+        if self.mismatch_batch is not None and not callable(self.mismatch_batch):
+            raise TypeError(
+                "mismatch_batch must be a callable Z (MX) -> (mean, jac, var) or None, got "
+                f"{type(self.mismatch_batch).__name__}"
+            )
 
     @classmethod
     def known(cls, nominal: ca.Function, B: np.ndarray, sigma_w: np.ndarray) -> HybridModel:
