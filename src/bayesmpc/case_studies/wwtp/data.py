@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -94,9 +95,12 @@ def default_workers(runs: int) -> int:
     return max(1, min(runs, os.cpu_count() or 1))
 
 
-# The controller of a worker process, built once per settings (the nominal MPC takes
-# about a second to build; its solves carry nothing from one run to the next)
-_CONTROLLERS: dict[str, Any] = {}
+@functools.lru_cache(maxsize=1)
+def _loop_functions(wwtp: WWTPSettings, data: DataSettings, mpc: MPCSettings):
+    """(nominal MPC, nominal step, plant step), built once per settings and process (the
+    MPC takes about a second to build; its solves carry nothing from one run to the next)."""
+    controller = nominal_mpc(wwtp, data.horizon, solver=data.solver, mpc=mpc)
+    return controller, nominal_step(wwtp), plant_step(wwtp)
 
 
 def simulate_run(
@@ -107,15 +111,7 @@ def simulate_run(
     Depends only on its arguments (the controller is reset before the run), so runs
     can be simulated in any order and in any process.
     """
-    key = repr((wwtp, data, mpc))
-    if key not in _CONTROLLERS:
-        _CONTROLLERS.clear()
-        _CONTROLLERS[key] = (
-            nominal_mpc(wwtp, data.horizon, solver=data.solver, mpc=mpc),
-            nominal_step(wwtp),
-            plant_step(wwtp),
-        )
-    controller, f, plant = _CONTROLLERS[key]
+    controller, f, plant = _loop_functions(wwtp, data, mpc)
     steps = round(data.days / wwtp.dt)
     real = run_realization(wwtp, seed, run)
     controller.set_reference(real["x_ref"], np.array(wwtp.u_ref))
