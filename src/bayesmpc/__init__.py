@@ -69,6 +69,7 @@ _EXPORTS: dict[str, str] = {
     "coarse_grid": "bayesmpc.control.coarse",
     "repeat_step": "bayesmpc.control.coarse",
     "MPC": "bayesmpc.control.mpc",
+    "RELAXED_STATUS": "bayesmpc.control.mpc",
     "MPCSettings": "bayesmpc.control.settings",
     "SolverSettings": "bayesmpc.control.settings",
     "lqr_gain": "bayesmpc.control.feedback",

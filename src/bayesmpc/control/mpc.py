@@ -26,13 +26,46 @@ from bayesmpc.validation import as_finite_array, check_int, check_positive
 if TYPE_CHECKING:
     from bayesmpc.control.settings import MPCSettings
 
+RELAXED_STATUS = "; x_1 bounds relaxed"
+"""Appended to a step's solver status (``MPC.stats.status``, ``Trajectory.status``) when
+:meth:`MPC.make_step` retried it without the state bounds of the first predicted state.
+
+Example
+-------
+``x⁺ = 0.1 x + 0.5 u`` with ``|x| ≤ 5`` and ``|u| ≤ 1``, measured at x = 100: no input
+keeps x_1 = 10 + 0.5 u in bounds, but the rest of the plan can be, so the retry solves
+and applies u = -1 (as far down as it goes).
+
+>>> import casadi as ca
+>>> import numpy as np
+>>> from bayesmpc import MPC, RELAXED_STATUS, TrackingOCP
+>>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p", 0)
+>>> step = ca.Function("f", [x, u, p], [0.1 * x + 0.5 * u])
+>>> ocp = TrackingOCP(step=step, horizon=5, Q=[1.0], Qt=[1.0], R=[0.1], Rc=[0.0],
+...                   x_lb=[-5.0], x_ub=[5.0], u_lb=[-1.0], u_ub=[1.0], x_scale=[1.0],
+...                   u_scale=[1.0])
+>>> mpc = MPC(ocp, dt=1.0, x_ref=[0.0], u_ref=[0.0])
+>>> u0 = mpc.make_step(np.array([100.0]), np.zeros(0))
+>>> mpc.stats.success, mpc.stats.relaxed, mpc.stats.status.endswith(RELAXED_STATUS)
+(True, True, True)
+>>> round(float(u0[0]), 3)
+-1.0
+"""
+
 BoundsFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 """Map times (d) of the horizon's stages to (lower, upper) bounds of the soft states."""
 
 
 @dataclass
 class StepStats:
-    """What happened in the last ``make_step``."""
+    """What happened in the last ``make_step``.
+
+    ``success`` (the applied input came from a solved plan), solver ``status`` and
+    ``iterations``, the step's wall time ``solve_time_s`` (s); ``fallback`` (a failed
+    step applied the shifted last plan or ``u_init``), ``solver_fallback`` (an RTI step
+    re-solved by IPOPT), ``relaxed`` (retried without x_1's state bounds; see
+    :data:`~bayesmpc.RELAXED_STATUS`); the soft states' slacks and the plan.
+    """
 
     success: bool = True
     status: str = ""
@@ -40,6 +73,7 @@ class StepStats:
     solve_time_s: float = 0.0
     fallback: bool = False
     solver_fallback: bool = False  # an RTI step re-solved by IPOPT
+    relaxed: bool = False  # retried with x_1's state bounds removed (success: did it solve)
     slack_max: float = 0.0
     slack_next: float = float("nan")
     predicted_next: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -273,9 +307,13 @@ class MPC:
     def make_step(self, x: np.ndarray, p: np.ndarray, t: float = 0.0) -> np.ndarray:
         """Solve the OCP from state ``x`` with model parameters ``p`` at time ``t``; return u.
 
-        A failed solve does not raise: the controller applies the next input of the
-        previous plan (shifted), or ``u_init`` if there is none, and records the
-        failure in :attr:`stats`.
+        A failed solve is tried once more with the state bounds of the first predicted
+        state ``x_1`` removed (``stats.relaxed``): ``x_1`` follows from the measured
+        state and the model, so when the model drives it out of bounds no input can
+        help, and the rest of the plan still keeps its bounds. If that fails too the
+        step does not raise: the controller applies the next input of the previous plan
+        (shifted), or ``u_init`` if there is none, and records the failure in
+        :attr:`stats`.
         """
         tic = time.perf_counter()
         ocp, lay = self.ocp, self.layout
@@ -295,48 +333,37 @@ class MPC:
         if lay.sigma.size:
             lbx[lay.sigma[0]] = ubx[lay.sigma[0]] = params[lay.p_sigma0] / self._sigma_scale()
         self._first_x = x
-        w0 = self._initial_guess(stage_p)
-        w0[lay.x[0]] = x / ocp.x_scale
-        lam_x0 = self._shift(self._lam_x0) if self._lam_x0 is not None else None
-        lam_g0 = self._shift_g(self._lam_g0) if self._lam_g0 is not None else None
+        guess = self._initial_guess(stage_p)
+        guess[lay.x[0]] = x / ocp.x_scale
+        lam_guess = (
+            (self._shift(self._lam_x0), self._shift_g(self._lam_g0))
+            if self._lam_x0 is not None and self._lam_g0 is not None
+            else (None, None)
+        )
         iterations = 0
         # With a linearized learned mean or zero-order tightening, each pass evaluates the
         # learned terms along the current guess and re-solves (the first pass uses the
         # shifted previous plan); otherwise one pass solves the NLP itself.
         passes = self.passes if self._terms_fn is not None else 1
-        for _ in range(passes):
-            std = sigma_plan = None
-            terms = self._plan_terms(w0, stage_p)
-            if terms is not None:
-                mean_d, jac_d, z, var_d, A, E = terms
-                if ocp.linearized is not None:
-                    params[lay.p_lin] = np.vstack([mean_d, jac_d, z]).T.ravel()
-                if ocp.propagation is not None and not ocp.covariance_in_nlp:
-                    sigma_plan = ocp.propagation.rollout_from_terms(
-                        A, var_d, self._sigma0_vech(), E, param_cov
-                    )
-                    std = self._soft_std(sigma_plan)
-                    self._tighten_inputs(sigma_plan, lbx, ubx)
-            lbg, ubg = self._constraint_bounds(t, std)
-            args: dict[str, Any] = dict(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-            if lam_x0 is not None:
-                args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
-            sol = self._solver(**args)
-            st = self._solver.stats()
-            iterations += int(st.get("iter_count", 0))
-            w = np.array(sol["x"]).ravel()
-            success = bool(st.get("success", False)) and np.all(np.isfinite(w))
-            if not success:
+        bounded_x1 = bool(np.any(np.isfinite(lbx[lay.x[1]]) | np.isfinite(ubx[lay.x[1]])))
+        for relaxed in (False, True) if bounded_x1 else (False,):
+            if relaxed:  # the failed solve's retry: x_1's state bounds removed
+                lbx[lay.x[1]], ubx[lay.x[1]] = -np.inf, np.inf
+            sol, st, w, sigma_plan, n_iter = self._solve_passes(
+                guess, lam_guess, params, lbx, ubx, stage_p, param_cov, t, passes
+            )
+            iterations += n_iter
+            success = bool(st.get("success", False)) and bool(np.all(np.isfinite(w)))
+            if success:
                 break
-            w0 = w
-            lam_x0, lam_g0 = np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel()
         elapsed = time.perf_counter() - tic  # the whole step: set-up, plan terms and solves
         self.stats = StepStats(
             success=success,
-            status=str(st.get("return_status", "")),
+            status=str(st.get("return_status", "")) + (RELAXED_STATUS if relaxed else ""),
             iterations=iterations,
             solve_time_s=elapsed,
             solver_fallback=bool(st.get("fallback", False)),
+            relaxed=relaxed,
         )
         if success:
             u = w[lay.u[0]] * ocp.u_scale
@@ -374,6 +401,56 @@ class MPC:
         return u
 
     # -- helpers --------------------------------------------------------------------
+    def _solve_passes(
+        self,
+        guess: np.ndarray,
+        lam_guess: tuple[np.ndarray | None, np.ndarray | None],
+        params: np.ndarray,
+        lbx: np.ndarray,
+        ubx: np.ndarray,
+        stage_p: np.ndarray,
+        param_cov: np.ndarray | None,
+        t: float,
+        passes: int,
+    ) -> tuple[dict, dict, np.ndarray, np.ndarray | None, int]:
+        """Up to ``passes`` linearize-and-solve passes from ``guess``; stops at a failure.
+
+        Returns the last solution and solver statistics, its primal vector, the plan's
+        propagated covariance (``None`` if the NLP carries it) and the iteration count.
+        ``params`` and the input bounds in ``lbx``/``ubx`` are updated in place.
+        """
+        ocp, lay = self.ocp, self.layout
+        w0 = guess.copy()
+        lam_x0, lam_g0 = lam_guess
+        iterations = 0
+        for _ in range(passes):
+            std = sigma_plan = None
+            terms = self._plan_terms(w0, stage_p)
+            if terms is not None:
+                mean_d, jac_d, z, var_d, A, E = terms
+                if ocp.linearized is not None:
+                    params[lay.p_lin] = np.vstack([mean_d, jac_d, z]).T.ravel()
+                if ocp.propagation is not None and not ocp.covariance_in_nlp:
+                    sigma_plan = ocp.propagation.rollout_from_terms(
+                        A, var_d, self._sigma0_vech(), E, param_cov
+                    )
+                    std = self._soft_std(sigma_plan)
+                    self._tighten_inputs(sigma_plan, lbx, ubx)
+            lbg, ubg = self._constraint_bounds(t, std)
+            args: dict[str, Any] = dict(x0=w0, p=params, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+            if lam_x0 is not None:
+                args["lam_x0"], args["lam_g0"] = lam_x0, lam_g0
+            sol = self._solver(**args)
+            st = self._solver.stats()
+            iterations += int(st.get("iter_count", 0))
+            w = np.array(sol["x"]).ravel()
+            success = bool(st.get("success", False)) and bool(np.all(np.isfinite(w)))
+            if not success:
+                break
+            w0 = w
+            lam_x0, lam_g0 = np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel()
+        return sol, st, w, sigma_plan, iterations
+
     def _sigma_scale(self) -> np.ndarray:
         assert self.ocp.propagation is not None
         return self.ocp.propagation.vech_scale(self.ocp.x_scale)

@@ -18,6 +18,7 @@ import numpy as np
 
 from bayesmpc import (
     MPC,
+    RELAXED_STATUS,
     GaussianProcessForecast,
     HybridModel,
     IndependentOutputs,
@@ -364,6 +365,7 @@ def run_episode(
         "median_step_ms": float(np.median(ms)),
         "p90_step_ms": float(np.percentile(ms, 90)),
         "failures": traj.failures,
+        "relaxed_steps": sum(status.endswith(RELAXED_STATUS) for status in traj.status),
         "soft_slack_max": float(traj.slack_max.max()),
         "n_steps": steps,
         "n_band_steps": int(np.sum(traj.t[1:] >= wwtp.funnel.start_time)),

@@ -94,6 +94,7 @@ def summarize_controller(results: Sequence[Mapping[str, Any]], target: float) ->
         "total_time_s_mean": _stat(np.mean, total_s),
         "failures": int(sum(failures)),
         "runs_with_failures": int(sum(f > 0 for f in failures)),
+        "relaxed_steps": int(sum(int(r.get("relaxed_steps", 0)) for r in results)),
         "soft_slack_max": _stat(np.max, _values(results, "soft_slack_max")),
         "diagnosis": _diagnosis(results, counted),
     }
