@@ -36,7 +36,7 @@ autodoc_type_aliases = {"BoundsFn": "bayesmpc.control.mpc.BoundsFn"}
 # Every cross-reference must resolve. The one exception: third-party and standard-library
 # types in signatures, whose inventories would have to be downloaded (intersphinx), and
 # the build runs offline.
-EXTERNAL = r"(numpy|np|casadi|ca|pandas|pd|matplotlib|collections|typing|os)(\..*)?"
+EXTERNAL = r"(numpy|np|casadi|ca|pandas|pd|matplotlib|collections|typing|os|pathlib)(\..*)?"
 nitpicky = True
 nitpick_ignore_regex = [(r"py:.*", EXTERNAL)]
 

@@ -94,6 +94,14 @@ _EXPORTS: dict[str, str] = {
     "CONFIDENCE": "bayesmpc.montecarlo.intervals",
     "wilson_interval": "bayesmpc.montecarlo.intervals",
     "run_bootstrap_interval": "bayesmpc.montecarlo.intervals",
+    # figures and reports
+    "styled_figure": "bayesmpc.report.figures",
+    "save_figure": "bayesmpc.report.figures",
+    "calibration_figure": "bayesmpc.report.figures",
+    "std_heatmaps_figure": "bayesmpc.report.figures",
+    "step_response_figure": "bayesmpc.report.figures",
+    "campaign_figure": "bayesmpc.report.figures",
+    "tradeoff_figure": "bayesmpc.report.figures",
     # artifacts
     "write_json": "bayesmpc.io",
     "read_json": "bayesmpc.io",

@@ -10,13 +10,13 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import matplotlib.pyplot as plt
 
-if TYPE_CHECKING:
-    from matplotlib.figure import Figure
-    from numpy.typing import ArrayLike
+# imported at run time (pyplot has loaded both) so that the API reference can resolve
+# the annotations of the exported figures
+from matplotlib.figure import Figure
+from numpy.typing import ArrayLike
 
 STYLE = {
     "figure.dpi": 110,
@@ -31,7 +31,22 @@ STYLE = {
 
 
 def styled_figure(nrows: int = 1, ncols: int = 1, **kwargs):
-    """A figure and axes in the house style."""
+    """A figure and its axes in the house style: :func:`matplotlib.pyplot.subplots` with
+    constrained layout, a light grid, no top or right spines.
+
+    ``nrows``, ``ncols`` and ``kwargs`` (``figsize`` in inches, ``sharex``, ...) are
+    those of ``plt.subplots``; :func:`save_figure` saves in the same style.
+
+    Example
+    -------
+    >>> import matplotlib.pyplot as plt
+    >>> from bayesmpc import styled_figure
+    >>> fig, (top, bottom) = styled_figure(2, 1, figsize=(6.0, 4.0), sharex=True)
+    >>> _ = top.plot([0.0, 1.0, 2.0], [1.0, 0.5, 0.2])
+    >>> top.get_ylabel(), len(fig.axes)
+    ('', 2)
+    >>> plt.close(fig)
+    """
     with plt.rc_context(STYLE):
         fig, axes = plt.subplots(nrows, ncols, constrained_layout=True, **kwargs)
     return fig, axes
@@ -86,6 +101,19 @@ def campaign_figure(
     bound, in the same unit; ``ylabel`` names the output and its unit. Left: rate and
     interval per controller against the ``target`` line (in %). Right: median and
     ``percentiles`` band of the output per controller over time.
+
+    Example
+    -------
+    >>> import matplotlib.pyplot as plt
+    >>> import numpy as np
+    >>> from bayesmpc import campaign_figure, wilson_interval
+    >>> rates = {"smpc": (8 / 200, *wilson_interval(8, 200))}
+    >>> runs = 1.0 + 0.1 * np.random.default_rng(0).standard_normal((20, 6))
+    >>> fig = campaign_figure(rates, {"smpc": runs}, np.arange(6.0), np.full(6, 0.8),
+    ...                       target=0.05, ylabel="x [m]", time_unit="s")
+    >>> [ax.get_ylabel() for ax in fig.axes]
+    ['step violation rate [%] (95 % interval)', 'x [m]']
+    >>> plt.close(fig)
     """
     import numpy as np
 
@@ -138,7 +166,17 @@ def campaign_figure(
 def save_figure(fig: Figure, stem: str | os.PathLike) -> list[Path]:
     """Save ``fig`` as ``<stem>.png`` and ``<stem>.svg`` (atomic writes) and close it.
 
-    Returns the two paths.
+    Returns the two paths. The layout is solved once, for the PNG, and reused for the SVG.
+
+    Example
+    -------
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from bayesmpc import save_figure, styled_figure
+    >>> fig, ax = styled_figure()
+    >>> _ = ax.plot([0.0, 1.0], [0.0, 1.0])
+    >>> [p.name for p in save_figure(fig, Path(tempfile.mkdtemp()) / "line")]
+    ['line.png', 'line.svg']
     """
     import io
 
@@ -170,6 +208,19 @@ def calibration_figure(
     frequencies of F(y) <= level and the miscalibration area (or None). Each panel
     shows every model's curve and the ideal diagonal; the legend gives the areas.
     ``titles`` optionally maps an output to its panel title.
+
+    Example
+    -------
+    >>> import matplotlib.pyplot as plt
+    >>> import numpy as np
+    >>> from bayesmpc import calibration_curve, calibration_figure, miscalibration_area
+    >>> y = np.random.default_rng(0).standard_normal(200)
+    >>> expected, observed = calibration_curve(y, np.zeros(200), np.ones(200))
+    >>> area = miscalibration_area(expected, observed)
+    >>> fig = calibration_figure({"y": {"GP": (expected, observed, area)}}, {"y": "output y"})
+    >>> [ax.get_title() for ax in fig.axes]
+    ['output y']
+    >>> plt.close(fig)
     """
     names = list(panels)
     fig, axes = styled_figure(1, len(names), figsize=(7.0, 4.0), squeeze=False)
@@ -219,6 +270,19 @@ def std_heatmaps_figure(
     grid) at ``level``. Every row shares one colour scale and one colour bar, so models
     are comparable per output; the scale is logarithmic if ``log`` (standard
     deviations often span orders of magnitude).
+
+    Example
+    -------
+    >>> import matplotlib.pyplot as plt
+    >>> import numpy as np
+    >>> from bayesmpc import std_heatmaps_figure
+    >>> gx, gy = np.linspace(0.0, 1.0, 5), np.linspace(0.0, 2.0, 4)
+    >>> std = 0.01 * np.outer(1.0 + gy, 1.0 + gx)  # (len(gy), len(gx)), in m
+    >>> maps = {"d": {"GP": std, "BNN": 2.0 * std}}
+    >>> fig = std_heatmaps_figure(gx, gy, maps, [[0.5, 1.0]], "x [m]", "v [m/s]", "m")
+    >>> [ax.get_title() for ax in fig.axes[:2]]
+    ['GP: std of d', 'BNN: std of d']
+    >>> plt.close(fig)
     """
     import numpy as np
     from matplotlib.colors import LogNorm, Normalize
@@ -351,6 +415,21 @@ def step_response_figure(
     input panel. Each state axis spans at most the range of the first two
     trajectories widened by ``clip`` times that range on each side, so one diverging
     model does not flatten the others; such a curve is marked "leaves the axes".
+    ``state_labels`` and ``u_label`` name the states and the input with their units;
+    times are in ``time_unit``.
+
+    Example
+    -------
+    >>> import matplotlib.pyplot as plt
+    >>> import numpy as np
+    >>> from bayesmpc import step_response_figure
+    >>> t = np.linspace(0.0, 5.0, 51)
+    >>> responses = {"plant": 1.0 - np.exp(-t)[:, None], "model": 1.0 - np.exp(-1.2 * t)[:, None]}
+    >>> fig = step_response_figure(t, responses, ["x [m]"], u_before=0.0, u_after=1.0,
+    ...                            u_label="u [N]", time_unit="s")
+    >>> [ax.get_ylabel() for ax in fig.axes]
+    ['x [m]', 'u [N]']
+    >>> plt.close(fig)
     """
     import numpy as np
 
@@ -426,6 +505,16 @@ def tradeoff_figure(
     cost)`` adds single points (e.g. the hybrid MPC); ``target`` is 1 - p. Left: step
     violation rate against band-phase cost. Right: step and unplanned violation rates
     against gamma.
+
+    Example
+    -------
+    >>> import matplotlib.pyplot as plt
+    >>> from bayesmpc import tradeoff_figure
+    >>> curves = {"smpc": [(0.5, 0.12, 1.0, 0.08), (1.0, 0.05, 1.3, 0.02), (1.5, 0.02, 1.7, None)]}
+    >>> fig = tradeoff_figure(curves, {"smpc": 1.0}, {"mpc": (0.3, 0.9)}, target=0.05)
+    >>> [ax.get_xlabel() for ax in fig.axes]
+    ['mean band-phase cost (t ≥ band start) [-]', 'back-off multiplier γ [-]']
+    >>> plt.close(fig)
     """
     fig, (ax, ax_g) = styled_figure(1, 2, figsize=(11.5, 4.4))
     for i, (name, points) in enumerate(curves.items()):

@@ -32,13 +32,6 @@ NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
         ("bayesmpc.report.document", "Table"),
         ("bayesmpc.report.document", "fmt"),
         ("bayesmpc.report.document", "write_document"),
-        ("bayesmpc.report.figures", "calibration_figure"),
-        ("bayesmpc.report.figures", "campaign_figure"),
-        ("bayesmpc.report.figures", "save_figure"),
-        ("bayesmpc.report.figures", "std_heatmaps_figure"),
-        ("bayesmpc.report.figures", "step_response_figure"),
-        ("bayesmpc.report.figures", "styled_figure"),
-        ("bayesmpc.report.figures", "tradeoff_figure"),
         ("bayesmpc.report.timing_figure", "save_timing_figure"),
         # re-exported by the case study's campaign package for its callers; found when
         # the check learned that a subpackage's own namespace is internal too

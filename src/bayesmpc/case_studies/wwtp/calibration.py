@@ -219,7 +219,7 @@ def calibrate(
 
 def _tradeoff_figure(run_dir: Path, record: dict[str, Any]) -> list[str]:
     """Step violation rate against band-phase cost for every evaluated γ."""
-    from bayesmpc.report.figures import save_figure, tradeoff_figure
+    from bayesmpc import save_figure, tradeoff_figure
 
     curves = {
         name: [

@@ -6,8 +6,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from bayesmpc import styled_figure
 from bayesmpc.case_studies.wwtp.plant import WWTPSettings, funnel_bounds
-from bayesmpc.report.figures import styled_figure
 
 
 def closed_loop_figure(wwtp: WWTPSettings, trajectories: Mapping[str, object]):

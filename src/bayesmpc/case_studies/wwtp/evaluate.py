@@ -654,7 +654,7 @@ def dataset_wwtp(data_dir: str | os.PathLike) -> WWTPSettings:
 
 
 def _calibration_plot(curves: dict, standardized: dict, fig_dir: Path) -> list[Path]:
-    from bayesmpc.report.figures import calibration_figure, save_figure
+    from bayesmpc import calibration_figure, save_figure
 
     panels = {
         f"d_{o}": {
@@ -698,7 +698,7 @@ def _heatmap_plot(
     zoom: np.ndarray | None = None,
 ) -> list[Path]:
     """Heat maps over the data's range, or over a zoom around the points ``zoom`` (n, 2)."""
-    from bayesmpc.report.figures import save_figure, std_heatmaps_figure
+    from bayesmpc import save_figure, std_heatmaps_figure
 
     if zoom is None:
         gx, gy = heatmap_grid(X_all, settings.heatmap_resolution, settings.heatmap_padding)
@@ -746,7 +746,7 @@ def _step_plot(
     settings: EvaluationSettings,
     fig_dir: Path,
 ) -> list[Path]:
-    from bayesmpc.report.figures import save_figure, step_response_figure
+    from bayesmpc import save_figure, step_response_figure
 
     labels = {"plant": "true plant (Contois)", "nominal": "nominal (Monod)"}
     labels.update({f"nominal+{k}": f"nominal + {v} mean" for k, v in MODEL_LABELS.items()})
@@ -773,8 +773,8 @@ def _band_plots(
     F_range: tuple[float, float],
     fig_dir: Path,
 ) -> list[Path]:
+    from bayesmpc import save_figure
     from bayesmpc.case_studies.wwtp.step_figures import step_bands_figure, step_targets_figure
-    from bayesmpc.report.figures import save_figure
 
     paths = []
     for state in OUTPUTS:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
-from bayesmpc.report.figures import styled_figure
+from bayesmpc import styled_figure
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

@@ -221,8 +221,8 @@ def _write_figure(
 ) -> list[str]:
     """Violation rates and X spread near the lower band edge: PNG + SVG in ``<name>/``."""
 
+    from bayesmpc import campaign_figure, save_figure
     from bayesmpc.case_studies.wwtp.plant import funnel_bounds
-    from bayesmpc.report.figures import campaign_figure, save_figure
 
     controllers = summary["controllers"]
     first = done[run_key(controllers[0], 0)]["result"]
