@@ -102,6 +102,11 @@ _EXPORTS: dict[str, str] = {
     "step_response_figure": "bayesmpc.report.figures",
     "campaign_figure": "bayesmpc.report.figures",
     "tradeoff_figure": "bayesmpc.report.figures",
+    "Block": "bayesmpc.report.document",
+    "Table": "bayesmpc.report.document",
+    "Figure": "bayesmpc.report.document",
+    "fmt": "bayesmpc.report.document",
+    "write_document": "bayesmpc.report.document",
     # artifacts
     "write_json": "bayesmpc.io",
     "read_json": "bayesmpc.io",

@@ -66,7 +66,18 @@ code { font-family: ui-monospace, SFMono-Regular, Menlo, monospace; font-size: .
 # -- document model ---------------------------------------------------------------------------
 @dataclass
 class Table:
-    """A table: header cells, rows of cells, which columns are numeric, a caption."""
+    """A table of a report document: its caption, header cells and rows of cells.
+
+    Cells are text, already formatted (e.g. by :func:`fmt`); ``numeric[i]`` right-aligns
+    column ``i`` (columns beyond ``numeric`` are left-aligned).
+
+    Example
+    -------
+    >>> from bayesmpc import Table, fmt
+    >>> t = Table("Runs", ["run", "cost"], [["0", fmt(1.2345)]], numeric=[False, True])
+    >>> t.rows
+    [['0', '1.23']]
+    """
 
     caption: str
     header: Sequence[str]
@@ -76,18 +87,54 @@ class Table:
 
 @dataclass
 class Figure:
-    """A PNG file under the report directory and its caption."""
+    """A figure of a report document: a PNG file under the report directory, its caption.
+
+    Not a matplotlib figure: :func:`save_figure` writes one as PNG, which this refers to.
+
+    Example
+    -------
+    >>> from pathlib import Path
+    >>> from bayesmpc import Figure
+    >>> Figure(Path("report/closed_loop.png"), "The closed loop").caption
+    'The closed loop'
+    """
 
     path: Path
     caption: str
 
 
 Block = tuple[str, Any]
-"""``("h2" | "h3" | "p" | "note" | "ul", text or list) | ("table", Table) | ("figure", Figure)``."""
+"""One block of a report document, ``(kind, content)``.
+
+``("h1" | "h2" | "h3" | "meta" | "p" | "note", text)``, ``("ul", list of texts)``,
+``("table", Table)`` or ``("figure", Figure)``; the first ``h1`` is the page's title.
+
+Example
+-------
+>>> from bayesmpc import Block, Table
+>>> blocks: list[Block] = [
+...     ("h1", "Results"),
+...     ("ul", ["two runs", "no violation"]),
+...     ("table", Table("Runs", ["run"], [["0"], ["1"]])),
+... ]
+>>> [kind for kind, _ in blocks]
+['h1', 'ul', 'table']
+"""
 
 
 def fmt(value: Any, digits: int = 3) -> str:
-    """A number for a table: ``digits`` significant digits, integers as is, ``–`` if missing."""
+    """A value as a table cell: numbers to ``digits`` significant digits, ``–`` if missing.
+
+    Integers stay whole (a space between thousands from 10 000), floats of magnitude
+    1e6 and above or below 1e-4 are in scientific notation, booleans are ``yes`` /
+    ``no``, ``None`` and non-finite floats ``–``, lists and tuples are joined by commas.
+
+    Example
+    -------
+    >>> from bayesmpc import fmt
+    >>> fmt(3.14159), fmt(0.000012), fmt(12345), fmt(None), fmt([0.5, True])
+    ('3.14', '1.20e-05', '12 345', '–', '0.500, yes')
+    """
     if value is None:
         return "–"
     if isinstance(value, bool):
@@ -205,7 +252,21 @@ def render_markdown(blocks: Sequence[Block], out_dir: str | os.PathLike) -> str:
 def write_document(
     out_dir: str | os.PathLike, blocks: Sequence[Block], stem: str = "report"
 ) -> tuple[Path, Path]:
-    """Write ``out_dir/<stem>.html`` and ``out_dir/<stem>.md`` atomically; returns both paths."""
+    """Write ``out_dir/<stem>.html`` and ``out_dir/<stem>.md`` atomically; returns both paths.
+
+    The HTML is self-contained (figures embedded as base64 PNG), the Markdown links
+    the PNG files relative to ``out_dir``. ``out_dir`` must exist
+    (``NotADirectoryError`` otherwise).
+
+    Example
+    -------
+    >>> import tempfile
+    >>> from bayesmpc import Table, write_document
+    >>> blocks = [("h1", "Results"), ("table", Table("Runs", ["run"], [["0"]]))]
+    >>> html, md = write_document(tempfile.mkdtemp(), blocks)
+    >>> html.name, md.read_text().splitlines()[0]
+    ('report.html', '# Results')
+    """
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         raise NotADirectoryError(f"report directory {out_dir} does not exist")

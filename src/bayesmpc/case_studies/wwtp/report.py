@@ -14,8 +14,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from bayesmpc import read_json
-from bayesmpc.report.document import Block, Figure, Table, fmt, write_document
+from bayesmpc import Block, Figure, Table, fmt, read_json, write_document
 
 MODEL_LABELS = {"gp": "GP", "sparse-gp": "sparse GP", "bnn": "BNN"}
 FIGURE_CAPTIONS = {
