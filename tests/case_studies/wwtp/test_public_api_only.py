@@ -27,7 +27,6 @@ NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
         ("bayesmpc.montecarlo.crossover", "median_summary"),
         ("bayesmpc.montecarlo.runlog", "callable_name"),
         ("bayesmpc.montecarlo.runlog", "fingerprint"),
-        ("bayesmpc.report.timing_figure", "save_timing_figure"),
         # re-exported by the case study's campaign package for its callers; found when
         # the check learned that a subpackage's own namespace is internal too
         ("bayesmpc.montecarlo", "MAX_ROUNDS"),

@@ -531,7 +531,7 @@ def timing_study(
     "crossover": {formulation: ...}, ...}``: an entry has ``n_points``, ``fit_s`` (s)
     and ``formulations`` (see :func:`run_task` and :func:`summarize`).
     """
-    from bayesmpc.report.timing_figure import save_timing_figure
+    from bayesmpc.case_studies.wwtp.timing_figure import save_timing_figure
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():

@@ -1,4 +1,9 @@
-"""The computation-time figure: median step time against training points, per formulation."""
+"""The computation-time study's figure: median step time against training points.
+
+It draws the study's record (``run_dir/timing.json``, written by
+:func:`~bayesmpc.case_studies.wwtp.timing.timing_study`): the exact and sparse GPs
+against the BNN, times in ms, the window's start in days.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from bayesmpc.report.figures import save_figure, styled_figure
+from bayesmpc import save_figure, styled_figure
 
 FORMULATION_TITLES = {
     "exact": "exact learned mean (inlined in the NLP)",
