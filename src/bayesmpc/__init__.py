@@ -94,6 +94,8 @@ _EXPORTS: dict[str, str] = {
     "CONFIDENCE": "bayesmpc.montecarlo.intervals",
     "wilson_interval": "bayesmpc.montecarlo.intervals",
     "run_bootstrap_interval": "bayesmpc.montecarlo.intervals",
+    "median_summary": "bayesmpc.montecarlo.crossover",
+    "bootstrap_crossover": "bayesmpc.montecarlo.crossover",
     # figures and reports
     "styled_figure": "bayesmpc.report.figures",
     "save_figure": "bayesmpc.report.figures",

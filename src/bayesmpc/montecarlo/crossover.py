@@ -59,7 +59,17 @@ def median_summary(
     """Median of ``samples`` with its percentile-bootstrap interval, quartiles and p90.
 
     Returns ``{"median", "interval": [lo, hi], "q25", "q75", "p90", "mean", "n"}`` in
-    the units of ``samples``.
+    the units of ``samples`` (e.g. ms). ``resamples`` bootstrap medians give the
+    ``confidence`` interval; ``rng`` defaults to seed 0, so the result is reproducible.
+
+    Example
+    -------
+    >>> from bayesmpc import median_summary
+    >>> s = median_summary([3.0, 1.0, 2.0, 4.0, 10.0], resamples=200)  # step times [ms]
+    >>> s["median"], s["q25"], s["q75"], s["n"]
+    (3.0, 2.0, 4.0, 5)
+    >>> s["interval"][0] <= s["median"] <= s["interval"][1]
+    True
     """
     x = _samples("samples", samples)
     check_probability("confidence", confidence)
@@ -142,11 +152,28 @@ def bootstrap_crossover(
     """The crossover of the medians of ``samples`` (one sample per size) with the
     median of ``reference``, and its percentile-bootstrap interval.
 
-    Every replicate resamples each size's sample and the reference with replacement
-    and reads off :func:`crossover_size`. Returns ``{"status", "size", "interval":
-    [lo, hi], "fraction": {status: share of replicates}, "resamples", "confidence"}``;
-    an interval end is ``None`` where that quantile of the replicates lies below the
-    smallest size (lower end) or beyond the largest (upper end).
+    The crossover is the smallest size from which on the medians stay above the
+    reference's, interpolated linearly in (log size, log time) between the two sizes
+    that bracket it (``crossover_size`` of this module). Every replicate resamples
+    each size's sample and the reference with replacement and reads it off. Returns
+    ``{"status", "size", "interval": [lo, hi], "fraction": {status: share of
+    replicates}, "resamples", "confidence"}``; an interval end is ``None`` where that
+    quantile of the replicates lies below the smallest size (lower end) or beyond the
+    largest (upper end). The status is ``"crossed"`` (``size`` interpolated),
+    ``"above-at-every-size"`` or ``"not-within-sizes"`` (``size`` is ``None``). Sizes
+    are in the caller's unit (e.g. training points), samples in one unit of time.
+
+    Example
+    -------
+    Step times that double with the size cross a reference of 5 ms at n = 250:
+
+    >>> from bayesmpc import bootstrap_crossover
+    >>> samples = [[2.0, 2.1, 1.9], [4.0, 4.2, 3.8], [8.0, 8.4, 7.6]]  # [ms]
+    >>> c = bootstrap_crossover([100, 200, 400], samples, [5.0, 5.1, 4.9], resamples=500)
+    >>> c["status"], round(c["size"])
+    ('crossed', 250)
+    >>> c["interval"][0] < 250 < c["interval"][1]
+    True
     """
     if len(samples) != len(sizes):
         raise ValueError(f"need one sample per size: {len(sizes)} sizes, {len(samples)} samples")

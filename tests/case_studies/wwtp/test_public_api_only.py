@@ -23,8 +23,6 @@ NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
         ("bayesmpc.control.propagation", "vech_indices"),
         ("bayesmpc.control.solvers", "SOLVERS"),
         ("bayesmpc.learning.support", "support_from_training"),
-        ("bayesmpc.montecarlo.crossover", "bootstrap_crossover"),
-        ("bayesmpc.montecarlo.crossover", "median_summary"),
         ("bayesmpc.montecarlo.runlog", "callable_name"),
         ("bayesmpc.montecarlo.runlog", "fingerprint"),
         # re-exported by the case study's campaign package for its callers; found when

@@ -479,7 +479,7 @@ def summarize(
     bootstrap_crossover` of the exact GPs against the BNN (``None`` without both).
     Seeded by ``seed``: the same step times give the same intervals.
     """
-    from bayesmpc.montecarlo.crossover import bootstrap_crossover, median_summary
+    from bayesmpc import bootstrap_crossover, median_summary
 
     key = f"{settings.clock}_ms"
     for g, group in enumerate(GROUPS):
