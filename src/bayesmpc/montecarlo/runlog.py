@@ -107,7 +107,23 @@ class RunLog:
 def finished_runs(
     records: Sequence[Mapping[str, Any]], seed: int, fingerprint: str
 ) -> dict[str, Mapping[str, Any]]:
-    """Records of one run (``seed`` and ``fingerprint``) by key, the first of duplicates winning."""
+    """Records of one run (``seed`` and ``fingerprint``) by key, the first of duplicates winning.
+
+    ``records`` as :func:`read_runs` returns them. These are the records a rerun of
+    :func:`run_monte_carlo` with that seed and fingerprint reuses; records of another
+    seed or fingerprint stay in the log, unused.
+
+    Example
+    -------
+    >>> from bayesmpc import finished_runs
+    >>> records = [
+    ...     {"key": "0", "seed": 1, "fingerprint": "f", "result": {"cost": 1.0}},
+    ...     {"key": "0", "seed": 1, "fingerprint": "f", "result": {"cost": 9.0}},  # duplicate
+    ...     {"key": "1", "seed": 1, "fingerprint": "g", "result": {"cost": 2.0}},  # other inputs
+    ... ]
+    >>> {k: r["result"] for k, r in finished_runs(records, 1, "f").items()}
+    {'0': {'cost': 1.0}}
+    """
     out: dict[str, Mapping[str, Any]] = {}
     for rec in records:
         if rec.get("seed") == seed and rec.get("fingerprint") == fingerprint:
@@ -116,7 +132,19 @@ def finished_runs(
 
 
 def callable_name(fn: Callable[..., Any]) -> str:
-    """``module.qualname`` of a function (of the function inside a ``functools.partial``)."""
+    """``module.qualname`` of a function (of the function inside a ``functools.partial``).
+
+    The name :func:`run_monte_carlo` records for its episode; its default fingerprint
+    is ``fingerprint(episode=callable_name(episode), params=params)``.
+
+    Example
+    -------
+    >>> import functools
+    >>> import json
+    >>> from bayesmpc import callable_name
+    >>> callable_name(json.dumps), callable_name(functools.partial(json.dumps, indent=2))
+    ('json.dumps', 'json.dumps')
+    """
     fn = getattr(fn, "func", fn)
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', repr(fn))}"
 
@@ -124,7 +152,19 @@ def callable_name(fn: Callable[..., Any]) -> str:
 def fingerprint(**parts: Any) -> str:
     """A short SHA-256 of JSON-ready ``parts`` (16 hex digits): the identity of a run's inputs.
 
-    Raises ``TypeError`` naming the part that is not JSON-ready.
+    Equal parts give an equal fingerprint in any process, whatever the order of the
+    keywords or of a dict's keys. It is what ``run_monte_carlo(fingerprint=...)`` and
+    :func:`finished_runs` take. Raises ``TypeError`` naming the part that is not
+    JSON-ready.
+
+    Example
+    -------
+    >>> from bayesmpc import fingerprint
+    >>> a = fingerprint(episode="pkg.mod.episode", params={"horizon": 20, "p": 0.95})
+    >>> len(a), a == fingerprint(params={"p": 0.95, "horizon": 20}, episode="pkg.mod.episode")
+    (16, True)
+    >>> a == fingerprint(episode="pkg.mod.episode", params={"horizon": 21, "p": 0.95})
+    False
     """
     for name, value in parts.items():
         try:

@@ -12,9 +12,7 @@ import pytest
 from scipy import stats
 
 from bayesmpc.case_studies.wwtp.campaign import (
-    MAX_ROUNDS,
     CampaignIncompleteError,
-    RunLog,
     cached_controller,
     campaign_fingerprint,
     clopper_pearson_interval,
@@ -30,6 +28,7 @@ from bayesmpc.case_studies.wwtp.campaign import (
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 from bayesmpc.case_studies.wwtp.train import TrainingSettings, load_models, train_models
 from bayesmpc.learning.multi_output import IndependentOutputs
+from bayesmpc.montecarlo import MAX_ROUNDS, RunLog
 from tests.case_studies.wwtp.fake_episode import calls, fake_episode
 
 CONTROLLERS = ("nominal", "hybrid-gp")

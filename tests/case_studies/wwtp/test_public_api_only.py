@@ -23,17 +23,6 @@ NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
         ("bayesmpc.control.propagation", "vech_indices"),
         ("bayesmpc.control.solvers", "SOLVERS"),
         ("bayesmpc.learning.support", "support_from_training"),
-        ("bayesmpc.montecarlo.runlog", "callable_name"),
-        ("bayesmpc.montecarlo.runlog", "fingerprint"),
-        # re-exported by the case study's campaign package for its callers; found when
-        # the check learned that a subpackage's own namespace is internal too
-        ("bayesmpc.montecarlo", "MAX_ROUNDS"),
-        ("bayesmpc.montecarlo", "TASK_RETRIES"),
-        ("bayesmpc.montecarlo", "WORKER_ENV"),
-        ("bayesmpc.montecarlo", "RunLog"),
-        ("bayesmpc.montecarlo", "finished_runs"),
-        ("bayesmpc.montecarlo", "open_client"),
-        ("bayesmpc.montecarlo", "run_task"),
     }
 )
 

@@ -28,7 +28,13 @@ The modules, one concept each:
 
 from __future__ import annotations
 
-from bayesmpc import clopper_pearson_interval, proportion, read_runs, wilson_interval
+from bayesmpc import (
+    clopper_pearson_interval,
+    finished_runs,
+    proportion,
+    read_runs,
+    wilson_interval,
+)
 from bayesmpc.case_studies.wwtp.campaign.constants import (
     CAMPAIGN_DIR,
     CONFIDENCE,
@@ -62,31 +68,18 @@ from bayesmpc.case_studies.wwtp.campaign.summary import (
     format_summary,
     summarize_controller,
 )
-from bayesmpc.montecarlo import (
-    MAX_ROUNDS,
-    TASK_RETRIES,
-    WORKER_ENV,
-    RunLog,
-    finished_runs,
-    open_client,
-    run_task,
-)
 
 __all__ = [
     "CAMPAIGN_DIR",
     "CLI_HELP",
     "CONFIDENCE",
     "INTERVALS_DOC",
-    "MAX_ROUNDS",
     "RUNS_FILE",
     "SUMMARY_FILE",
-    "TASK_RETRIES",
-    "WORKER_ENV",
     "CampaignIncompleteError",
     "CampaignParams",
     "EpisodeFn",
     "ModelPayload",
-    "RunLog",
     "cached_controller",
     "campaign_fingerprint",
     "campaign_task",
@@ -95,14 +88,12 @@ __all__ = [
     "closed_loop_episode",
     "finished_runs",
     "format_summary",
-    "open_client",
     "proportion",
     "read_model_files",
     "read_runs",
     "required_kind",
     "run_campaign",
     "run_key",
-    "run_task",
     "summarize_controller",
     "wilson_interval",
     "worker_config",

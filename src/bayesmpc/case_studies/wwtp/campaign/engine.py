@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from bayesmpc import callable_name, fingerprint
 from bayesmpc.case_studies.wwtp.campaign.constants import EpisodeFn
 from bayesmpc.case_studies.wwtp.campaign.payload import (
     ModelPayload,
@@ -24,7 +25,6 @@ from bayesmpc.case_studies.wwtp.campaign.payload import (
     worker_models,
 )
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
-from bayesmpc.montecarlo.runlog import callable_name, fingerprint
 
 # ---------------------------------------------------------------------- worker side
 

@@ -16,7 +16,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from bayesmpc import MonteCarloIncompleteError, run_monte_carlo, write_json
+from bayesmpc import MonteCarloIncompleteError, callable_name, run_monte_carlo, write_json
 from bayesmpc.case_studies.wwtp.campaign.constants import (
     CAMPAIGN_DIR,
     CONFIDENCE,
@@ -41,7 +41,6 @@ from bayesmpc.case_studies.wwtp.campaign.summary import (
 )
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 from bayesmpc.errors import ComputationError
-from bayesmpc.montecarlo.runlog import callable_name
 from bayesmpc.validation import check_int
 
 CLI_HELP = (
