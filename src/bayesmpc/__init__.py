@@ -48,6 +48,7 @@ _EXPORTS: dict[str, str] = {
     "build_regressor": "bayesmpc.learning.registry",
     "load_models": "bayesmpc.learning.bundles",
     "ModelFiles": "bayesmpc.learning.bundles",
+    "support_from_training": "bayesmpc.learning.support",
     # accuracy and calibration of learned models
     "rmse": "bayesmpc.learning.metrics",
     "gaussian_nll": "bayesmpc.learning.metrics",
@@ -65,6 +66,7 @@ _EXPORTS: dict[str, str] = {
     "HybridModel": "bayesmpc.control.hybrid",
     "state_features": "bayesmpc.control.hybrid",
     "CovariancePropagation": "bayesmpc.control.propagation",
+    "vech_indices": "bayesmpc.control.propagation",
     "TrackingOCP": "bayesmpc.control.ocp",
     "coarse_grid": "bayesmpc.control.coarse",
     "repeat_step": "bayesmpc.control.coarse",
@@ -72,6 +74,7 @@ _EXPORTS: dict[str, str] = {
     "RELAXED_STATUS": "bayesmpc.control.mpc",
     "MPCSettings": "bayesmpc.control.settings",
     "SolverSettings": "bayesmpc.control.settings",
+    "SOLVERS": "bayesmpc.control.solvers",
     "lqr_gain": "bayesmpc.control.feedback",
     "linearize": "bayesmpc.control.feedback",
     # simulation and evaluation

@@ -98,7 +98,7 @@ class MPC:
         Optional function of the stage times giving time-varying bounds on the
         soft states (e.g. a band that is known over the whole horizon).
     solver:
-        One of ``bayesmpc.control.solvers.SOLVERS``: ``"ipopt"``, or ``"rti"`` /
+        One of :data:`~bayesmpc.SOLVERS`: ``"ipopt"``, or ``"rti"`` /
         ``"rti-<qp>"`` (real-time iteration, IPOPT on its failed or poor steps).
     solver_options:
         Options of the RTI solvers (``bayesmpc.control.solvers.RTI_OPTIONS``).

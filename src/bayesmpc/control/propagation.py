@@ -33,7 +33,20 @@ from bayesmpc.control.compile import BufferedFunction
 
 
 def vech_indices(n: int) -> list[tuple[int, int]]:
-    """(row, col) pairs of the lower triangle, column by column."""
+    """(row, col) pairs of the lower triangle of an ``n`` × ``n`` matrix, column by column.
+
+    The order of a covariance's ``vech`` in :class:`CovariancePropagation` and the
+    MPC's predicted covariances: entry ``k`` of the vector is the matrix entry
+    ``vech_indices(n)[k]``.
+
+    Example
+    -------
+    >>> from bayesmpc import vech_indices
+    >>> vech_indices(2)
+    [(0, 0), (1, 0), (1, 1)]
+    >>> [vech_indices(2).index((i, i)) for i in range(2)]  # where the variances are
+    [0, 2]
+    """
     return [(i, j) for j in range(n) for i in range(j, n)]
 
 

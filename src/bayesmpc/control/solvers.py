@@ -11,11 +11,20 @@ from bayesmpc.control.rti import DEFAULT_QP_SOLVER, QP_SOLVERS, RTISolver
 SOLVERS = ("ipopt", "rti", *(f"rti-{q}" for q in QP_SOLVERS))
 """Solvers offered. ``ipopt``: the NLP solved to convergence (interior point, warm-started
 primal and dual variables). ``rti``: the real-time iteration of
-:mod:`bayesmpc.control.rti` (one Gauss–Newton SQP step per call) with its default QP
+``bayesmpc.control.rti`` (one Gauss–Newton SQP step per call) with its default QP
 solver, ``rti-<qp>`` with QP solver ``<qp>``; a failed or poor RTI step is re-solved
-by IPOPT (built on first need), see :class:`FallbackSolver`. fatrop (structure
+by IPOPT (built on first need; ``FallbackSolver`` of this module). fatrop (structure
 detection) raised inside the solver on this transcription, and CasADi's sqpmethod with
-qrqp or OSQP did not converge within 100 iterations, so they are not offered."""
+qrqp or OSQP did not converge within 100 iterations, so they are not offered.
+
+Example
+-------
+>>> from bayesmpc import SOLVERS, SolverSettings
+>>> SOLVERS[:3]
+('ipopt', 'rti', 'rti-hpipm')
+>>> SolverSettings(name="rti-piqp").name in SOLVERS
+True
+"""
 
 RTI_OPTIONS = (
     "iterations",

@@ -245,6 +245,26 @@ class DataSupport:
 def support_from_training(
     X: Any, Y: Any, lengthscale: float = DEFAULT_LENGTHSCALE, **kwargs: Any
 ) -> DataSupport:
-    """Support of training inputs ``X`` (n, d) with ``c_j = Var(Y[:, j])`` (original units)."""
+    """Support of training inputs ``X`` (n, d) with ``c_j = Var(Y[:, j])`` (original units).
+
+    The :class:`~bayesmpc.learning.support.DataSupport` of ``X`` whose inflation of
+    output ``j`` is the variance of its targets ``Y[:, j]`` (units squared): far from
+    the data a model's variance is at least the targets' spread. ``lengthscale`` ℓ is
+    in standardized input units; ``kwargs`` (``resolution``, ``at_data``, ``scaler``)
+    go to ``DataSupport.from_inputs``.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> from bayesmpc import support_from_training
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(0.0, 1.0, size=(50, 2))  # training inputs (n, d)
+    >>> Y = 0.1 * rng.standard_normal((50, 1))  # targets (n, 1), e.g. in m
+    >>> support = support_from_training(X, Y)
+    >>> support.deficit([X[0], [10.0, 10.0]]).round(2).tolist()  # on the data, far away
+    [0.05, 1.0]
+    >>> bool(np.isclose(support.inflation[0], Y.var()))  # in m²
+    True
+    """
     Y = as_finite_array("Y", Y, ndim=2)
     return DataSupport.from_inputs(X, Y.var(axis=0), lengthscale=lengthscale, **kwargs)

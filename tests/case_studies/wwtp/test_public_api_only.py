@@ -2,10 +2,9 @@
 
 Every ``import`` / ``from … import`` of every file of ``bayesmpc.case_studies.wwtp`` is
 read with ``ast``. An import of a module of the core's subpackages (``bayesmpc.control.…``,
-``bayesmpc.learning.…``, …) fails the test unless it is in :data:`NOT_YET_PUBLIC`: the
-names the case study still takes from internals (issue 12, item 3, not finished). The
-list may only shrink: exporting a name from ``bayesmpc`` (docstring with an example, API
-reference) or moving it into the case study removes its entry.
+``bayesmpc.learning.…``, …) fails the test unless it is in :data:`NOT_YET_PUBLIC`, which
+is empty: a name the case study needs is exported from ``bayesmpc`` (docstring with an
+example, API reference) or lives in the case study.
 """
 
 from __future__ import annotations
@@ -18,13 +17,8 @@ import bayesmpc.case_studies.wwtp as wwtp
 INTERNAL = ("control", "learning", "simulation", "montecarlo", "disturbances", "systems", "report")
 """The core's subpackages: their modules are internal, ``bayesmpc`` is the front door."""
 
-NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
-    {
-        ("bayesmpc.control.propagation", "vech_indices"),
-        ("bayesmpc.control.solvers", "SOLVERS"),
-        ("bayesmpc.learning.support", "support_from_training"),
-    }
-)
+NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset()
+"""Names the case study may still take from internals: none (issue 12)."""
 
 
 def _is_internal(module: str) -> bool:

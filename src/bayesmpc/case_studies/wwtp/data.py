@@ -16,6 +16,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from bayesmpc import (
+    SOLVERS,
     MPCSettings,
     Trajectory,
     __version__,
@@ -31,7 +32,6 @@ from bayesmpc.case_studies.wwtp.case_study import (
     simulate_plant,
 )
 from bayesmpc.case_studies.wwtp.plant import Influent, WWTPSettings
-from bayesmpc.control.solvers import SOLVERS
 from bayesmpc.errors import DataError, MissingInputError
 from bayesmpc.io import atomic_write_text
 from bayesmpc.settings import Settings, setting

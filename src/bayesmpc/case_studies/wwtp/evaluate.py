@@ -80,6 +80,7 @@ from bayesmpc import (
     miscalibration_area,
     read_json,
     rmse,
+    support_from_training,
     write_json,
 )
 from bayesmpc.case_studies.wwtp.case_study import UNITS, nominal_step, plant_step
@@ -96,7 +97,6 @@ from bayesmpc.case_studies.wwtp.train import (
 )
 from bayesmpc.errors import ArtifactError, ConfigError, MissingInputError
 from bayesmpc.io import atomic_write_text
-from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import (
     check_choice,
@@ -477,7 +477,7 @@ def predictive_rollout(
 
 def state_std(sigma_vech: np.ndarray, nx: int) -> np.ndarray:
     """Standard deviation of each state (n, nx) from covariance ``vech`` rows (n, n_vech)."""
-    from bayesmpc.control.propagation import vech_indices
+    from bayesmpc import vech_indices
 
     idx = vech_indices(nx)
     cols = [idx.index((i, i)) for i in range(nx)]

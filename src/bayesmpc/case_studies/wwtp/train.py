@@ -21,11 +21,11 @@ from bayesmpc import (
     SparseGPSettings,
     build_regressor,
     known_kinds,
+    support_from_training,
     write_json,
 )
 from bayesmpc import load_models as load_bundles
 from bayesmpc.case_studies.wwtp.data import load_dataset
-from bayesmpc.learning.support import support_from_training
 from bayesmpc.settings import Settings, setting
 from bayesmpc.validation import check_choice, check_int, check_positive
 
