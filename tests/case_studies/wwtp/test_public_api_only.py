@@ -2,10 +2,9 @@
 
 Every ``import`` / ``from … import`` of every file of ``bayesmpc.case_studies.wwtp`` is
 read with ``ast``. An import of a module of the core's subpackages (``bayesmpc.control.…``,
-``bayesmpc.learning.…``, …) fails the test unless it is in :data:`NOT_YET_PUBLIC`: the
-names the case study still takes from internals (issue 12, item 3, not finished). The
-list may only shrink: exporting a name from ``bayesmpc`` (docstring with an example, API
-reference) or moving it into the case study removes its entry.
+``bayesmpc.learning.…``, …) fails the test unless it is in :data:`NOT_YET_PUBLIC`, which
+is empty: a name the case study needs is exported from ``bayesmpc`` (docstring with an
+example, API reference) or lives in the case study.
 """
 
 from __future__ import annotations
@@ -18,39 +17,8 @@ import bayesmpc.case_studies.wwtp as wwtp
 INTERNAL = ("control", "learning", "simulation", "montecarlo", "disturbances", "systems", "report")
 """The core's subpackages: their modules are internal, ``bayesmpc`` is the front door."""
 
-NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset(
-    {
-        ("bayesmpc.control.propagation", "vech_indices"),
-        ("bayesmpc.control.solvers", "SOLVERS"),
-        ("bayesmpc.learning.support", "support_from_training"),
-        ("bayesmpc.montecarlo.crossover", "bootstrap_crossover"),
-        ("bayesmpc.montecarlo.crossover", "median_summary"),
-        ("bayesmpc.montecarlo.runlog", "callable_name"),
-        ("bayesmpc.montecarlo.runlog", "fingerprint"),
-        ("bayesmpc.report.document", "Block"),
-        ("bayesmpc.report.document", "Figure"),
-        ("bayesmpc.report.document", "Table"),
-        ("bayesmpc.report.document", "fmt"),
-        ("bayesmpc.report.document", "write_document"),
-        ("bayesmpc.report.figures", "calibration_figure"),
-        ("bayesmpc.report.figures", "campaign_figure"),
-        ("bayesmpc.report.figures", "save_figure"),
-        ("bayesmpc.report.figures", "std_heatmaps_figure"),
-        ("bayesmpc.report.figures", "step_response_figure"),
-        ("bayesmpc.report.figures", "styled_figure"),
-        ("bayesmpc.report.figures", "tradeoff_figure"),
-        ("bayesmpc.report.timing_figure", "save_timing_figure"),
-        # re-exported by the case study's campaign package for its callers; found when
-        # the check learned that a subpackage's own namespace is internal too
-        ("bayesmpc.montecarlo", "MAX_ROUNDS"),
-        ("bayesmpc.montecarlo", "TASK_RETRIES"),
-        ("bayesmpc.montecarlo", "WORKER_ENV"),
-        ("bayesmpc.montecarlo", "RunLog"),
-        ("bayesmpc.montecarlo", "finished_runs"),
-        ("bayesmpc.montecarlo", "open_client"),
-        ("bayesmpc.montecarlo", "run_task"),
-    }
-)
+NOT_YET_PUBLIC: frozenset[tuple[str, str]] = frozenset()
+"""Names the case study may still take from internals: none (issue 12)."""
 
 
 def _is_internal(module: str) -> bool:

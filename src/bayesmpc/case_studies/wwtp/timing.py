@@ -479,7 +479,7 @@ def summarize(
     bootstrap_crossover` of the exact GPs against the BNN (``None`` without both).
     Seeded by ``seed``: the same step times give the same intervals.
     """
-    from bayesmpc.montecarlo.crossover import bootstrap_crossover, median_summary
+    from bayesmpc import bootstrap_crossover, median_summary
 
     key = f"{settings.clock}_ms"
     for g, group in enumerate(GROUPS):
@@ -531,7 +531,7 @@ def timing_study(
     "crossover": {formulation: ...}, ...}``: an entry has ``n_points``, ``fit_s`` (s)
     and ``formulations`` (see :func:`run_task` and :func:`summarize`).
     """
-    from bayesmpc.report.timing_figure import save_timing_figure
+    from bayesmpc.case_studies.wwtp.timing_figure import save_timing_figure
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
