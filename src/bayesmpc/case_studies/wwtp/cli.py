@@ -333,6 +333,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         progress=not args.quiet,
         force=args.force,
+        overlap=False if args.serial else None,
     )
     print(f"{'stage':16s} {'seconds':>8s}  this run")
     for name, s in results["stages"].items():
@@ -561,7 +562,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="shrink every stage (about 2 min); see QUICK_OVERRIDES in experiments/reproduce.py",
+        help="shrink every stage (about 2 min); see QUICK_OVERRIDES in "
+        "bayesmpc/case_studies/wwtp/reproduce.py",
     )
     p.add_argument(
         "--jobs",
@@ -575,6 +577,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="overwrite files in --out that no reproduce run wrote (e.g. your own "
         "generate-data output); without it reproduce refuses and lists them",
+    )
+    p.add_argument(
+        "--serial",
+        action="store_true",
+        help="run the stages one after another (default with 2 or more CPUs: train-sparse-gp "
+        "beside the other trainings and evaluate beside closed-loop, in a second process)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

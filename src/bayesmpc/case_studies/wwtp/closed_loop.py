@@ -436,9 +436,14 @@ def compare_controllers(
     models = load_models(run_dir)
     results: dict[str, dict[str, Any]] = {}
     trajectories: dict[str, Any] = {}
+    # Every controller is built (and its functions compiled) before any loop runs, so
+    # the loops' step times are measured after the compilations, not between them.
+    built = {
+        name: build_controller(name, models, wwtp, mpc, cl)
+        for name in tqdm(names, desc="build", unit="controller", disable=not progress)
+    }
     for name in tqdm(names, desc="closed loop", unit="controller", disable=not progress):
-        controller = build_controller(name, models, wwtp, mpc, cl)
-        traj, summary = run_episode(controller, name, wwtp, cl, seed, 0)
+        traj, summary = run_episode(built[name], name, wwtp, cl, seed, 0)
         if summary["n_steps"] > 0 and summary["failures"] >= summary["n_steps"]:
             raise ComputationError(
                 f"every one of the {summary['n_steps']} MPC solves of controller {name!r} "

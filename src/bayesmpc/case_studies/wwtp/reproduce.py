@@ -37,6 +37,7 @@ pipeline on a small problem, in about two minutes on two cores.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import os
 from collections.abc import Callable, Iterator, Mapping
@@ -44,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from bayesmpc import __version__, known_kinds, read_json, write_json
+from bayesmpc.background import Background
 from bayesmpc.case_studies.wwtp.config import CaseStudyConfig
 from bayesmpc.errors import ForeignDataError, RunDirectoryLockedError
 from bayesmpc.rundir import run_lock
@@ -61,6 +63,8 @@ STAGES = (
     "report",
 )
 MODEL_KINDS = known_kinds()
+BACKGROUND_TRAINING = "sparse-gp"
+"""The training stage that runs beside the others (the slowest of the three)."""
 RESULTS_FILE = "results.json"
 STAGE_OUTPUTS: dict[str, list[str]] = {
     "data": ["dataset.csv", "dataset.json"],
@@ -213,8 +217,10 @@ def collect_results(
         "version": __version__,
         "config": cfg.to_dict(),
         "seed": seed,
-        "stages": {
-            name: {"seconds": r.seconds, "cached": r.cached} for name, r in runner.results.items()
+        "stages": {  # in pipeline order, whichever finished first
+            name: {"seconds": r.seconds, "cached": r.cached}
+            for name in STAGES
+            if (r := runner.results.get(name)) is not None
         },
         "data": {k: data[k] for k in ("n_points", "n_train", "n_test")},
         "gp": {
@@ -249,6 +255,7 @@ def reproduce(
     progress: bool = True,
     after_stage: Callable[[str], None] | None = None,
     force: bool = False,
+    overlap: bool | None = None,
 ) -> dict[str, Any]:
     """Run every stage into ``out`` (skipping cached ones); returns the results dict.
 
@@ -256,8 +263,15 @@ def reproduce(
     without it such files make ``reproduce`` refuse before any work
     (:class:`~bayesmpc.errors.ForeignDataError`, naming them).
 
+    ``overlap`` (default: when there are two or more CPUs) runs two stages in a second
+    process beside the main one: ``train-sparse-gp`` beside the other two trainings, and
+    ``evaluate`` beside ``closed-loop``, which builds (compiles) every controller before it
+    runs any loop, so its step times are mostly measured after ``evaluate`` has finished.
+    The computation-time study runs alone. The results do not depend on ``overlap``.
+
     ``after_stage(name)`` is called after each stage has finished and been recorded
-    (a hook for progress reporting and tests).
+    (a hook for progress reporting and tests); a background stage is reported when it
+    is joined.
     """
     from tqdm.auto import tqdm
 
@@ -271,6 +285,10 @@ def reproduce(
     check_int("jobs", jobs, minimum=1)
     if not isinstance(force, bool):
         raise TypeError(f"force must be a bool, got {type(force).__name__}")
+    if overlap is None:
+        overlap = (os.cpu_count() or 1) >= 2
+    if not isinstance(overlap, bool):
+        raise TypeError(f"overlap must be a bool or None, got {type(overlap).__name__}")
     cfg = config or CaseStudyConfig()
     if quick:
         cfg = quick_config(cfg)
@@ -281,15 +299,29 @@ def reproduce(
     c = cfg.to_dict()
     data_in = [out / "dataset.csv", out / "dataset.json"]
 
-    def step(name: str, settings: dict, fn: Callable[[], Any], inputs=(), outputs=()) -> None:
+    def run(name: str, settings: dict, fn: Callable[[], Any], inputs=(), outputs=()) -> None:
         assert list(outputs) == STAGE_OUTPUTS[name], name
-        bar.set_postfix_str(name)
         runner.run(name, settings, fn, inputs=inputs, outputs=outputs)
+
+    def finished(name: str) -> None:
         bar.update()
         if after_stage is not None:
             after_stage(name)
 
-    with directory_lock(out):
+    def step(name: str, settings: dict, fn: Callable[[], Any], inputs=(), outputs=()) -> None:
+        bar.set_postfix_str(name)
+        run(name, settings, fn, inputs, outputs)
+        finished(name)
+
+    def beside(name: str, settings: dict, fn: Callable[..., Any], args: tuple, inputs, outputs):
+        """Start stage ``name`` beside the main thread: ``fn(*args)`` in the worker."""
+        bg.start(name, lambda: run(name, settings, lambda: bg.call(fn, *args), inputs, outputs))
+
+    def join(name: str) -> None:
+        bg.join(name)
+        finished(name)
+
+    with directory_lock(out), Background(enabled=overlap) as bg:
         if not force:
             check_foreign(runner)
         try:
@@ -299,20 +331,27 @@ def reproduce(
                 lambda: _data_stage(out, cfg, seed, progress),
                 outputs=STAGE_OUTPUTS["data"],
             )
-            for kind in MODEL_KINDS:
-                step(
-                    f"train-{kind}",
-                    {"model": kind, "training": cfg.training.for_kind(kind)},
-                    lambda kind=kind: _train_stage(out, cfg, kind),
-                    inputs=data_in,
-                    outputs=STAGE_OUTPUTS[f"train-{kind}"],
-                )
-            step(
+            for kind in (
+                BACKGROUND_TRAINING,
+                *(k for k in MODEL_KINDS if k != BACKGROUND_TRAINING),
+            ):
+                name = f"train-{kind}"
+                settings = {"model": kind, "training": cfg.training.for_kind(kind)}
+                if kind == BACKGROUND_TRAINING:
+                    beside(
+                        name, settings, _train_stage, (out, cfg, kind), data_in, STAGE_OUTPUTS[name]
+                    )
+                else:
+                    fn = functools.partial(_train_stage, out, cfg, kind)
+                    step(name, settings, fn, data_in, STAGE_OUTPUTS[name])
+            join(f"train-{BACKGROUND_TRAINING}")
+            beside(
                 "evaluate",
                 {"evaluation": c.get("evaluation", {})},
-                lambda: _evaluate_stage(out, cfg),
-                inputs=[*data_in, *(out / k for k in MODEL_KINDS)],
-                outputs=STAGE_OUTPUTS["evaluate"],
+                _evaluate_stage,
+                (out, cfg),
+                [*data_in, *(out / k for k in MODEL_KINDS)],
+                STAGE_OUTPUTS["evaluate"],
             )
             cl = dict(c["closed_loop"])
             step(
@@ -322,6 +361,7 @@ def reproduce(
                 inputs=[out / k for k in _closed_loop_kinds(cfg)],
                 outputs=STAGE_OUTPUTS["closed-loop"],
             )
+            join("evaluate")  # the computation-time study runs alone
             cl_timing = {k: v for k, v in cl.items() if k not in ("controllers", "days")}
             step(
                 "timing",
