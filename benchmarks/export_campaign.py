@@ -17,8 +17,8 @@ import io
 from pathlib import Path
 from typing import Any
 
+from bayesmpc import finished_runs, read_runs
 from bayesmpc.io import atomic_write_text, read_json, write_json
-from bayesmpc.montecarlo.runlog import finished_runs, read_runs
 
 COLUMNS = (
     "controller",

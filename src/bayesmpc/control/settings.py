@@ -58,7 +58,7 @@ class SolverSettings(Settings):
         "ipopt",
         "ipopt (the NLP solved to convergence) or rti / rti-<qp> (real-time iteration: one "
         "Gauss-Newton SQP step per MPC step, a few in strong transients, IPOPT on its failed "
-        "or poor steps); bayesmpc.control.solvers.SOLVERS lists them",
+        "or poor steps); bayesmpc.SOLVERS lists them",
     )
     max_iter: int = setting(100, "IPOPT iteration limit per solve (also the RTI's fallback)")
     tol: float = setting(1e-6, "IPOPT convergence tolerance, in the NLP's scaled units")
