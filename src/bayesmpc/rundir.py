@@ -55,7 +55,7 @@ def run_lock(
 ) -> Iterator[Path]:
     """Hold the run-directory lock of ``directory`` for ``command`` (after a writability check).
 
-    Raises :class:`RunDirectoryLockedError` at once if another process holds it.
+    Raises :class:`~bayesmpc.errors.RunDirectoryLockedError` at once if another process holds it.
     """
     directory = check_writable(directory, subdirs)
     path = directory / LOCK_NAME

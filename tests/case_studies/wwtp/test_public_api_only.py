@@ -4,7 +4,9 @@ Every ``import`` / ``from … import`` of every file of ``bayesmpc.case_studies.
 read with ``ast``. An import of a module of the core's subpackages (``bayesmpc.control.…``,
 ``bayesmpc.learning.…``, …) fails the test unless it is in :data:`NOT_YET_PUBLIC`, which
 is empty: a name the case study needs is exported from ``bayesmpc`` (docstring with an
-example, API reference) or lives in the case study.
+example, API reference) or lives in the case study. Besides ``bayesmpc`` itself, the case
+study may import only the infrastructure modules that ``docs/api.rst`` documents
+(settings, validation, files, errors, stages, locks, interrupts, background work).
 """
 
 from __future__ import annotations
@@ -79,3 +81,32 @@ def test_the_checker_sees_every_import_form(tmp_path: Path) -> None:
         ("a.py", "bayesmpc.montecarlo", "RunLog"),
         ("a.py", "bayesmpc.simulation", "*"),
     }
+
+
+def test_the_case_study_imports_only_documented_top_level_modules() -> None:
+    import re
+
+    root = Path(wwtp.__file__).parent
+    api = (Path(__file__).resolve().parents[3] / "docs" / "api.rst").read_text()
+    documented = set(re.findall(r"^\.\. automodule:: (bayesmpc\.\w+)$", api, re.MULTILINE))
+    imported: set[tuple[str, str]] = set()
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            modules = (
+                [node.module]
+                if isinstance(node, ast.ImportFrom) and node.module and node.level == 0
+                else [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else []
+            )
+            for module in modules:
+                parts = module.split(".")
+                core = parts[0] == "bayesmpc" and len(parts) >= 2
+                if core and parts[1] != "case_studies" and parts[1] not in INTERNAL:
+                    imported.add((path.relative_to(root).as_posix(), ".".join(parts[:2])))
+    undocumented = sorted((f, m) for f, m in imported if m not in documented)
+    assert documented >= {"bayesmpc.settings", "bayesmpc.errors"}, documented
+    assert not undocumented, (
+        "the case study imports core modules that docs/api.rst does not document "
+        f"(export the names from bayesmpc or document the module): {undocumented}"
+    )
