@@ -18,7 +18,9 @@ DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 def test_api_page_documents_every_exported_name():
     text = (DOCS / "api.rst").read_text(encoding="utf-8")
-    documented = set(re.findall(r"^\.\. auto\w+:: bayesmpc\.(\w+)\s*$", text, flags=re.M))
+    # names, not the infrastructure modules documented as modules (``automodule``)
+    pattern = r"^\.\. auto(?!module)\w+:: bayesmpc\.(\w+)\s*$"
+    documented = set(re.findall(pattern, text, flags=re.M))
     exported = set(bayesmpc.__all__) - {"__version__"}
     assert not exported - documented, f"add to docs/api.rst: {sorted(exported - documented)}"
     assert not documented - exported, f"not exported: {sorted(documented - exported)}"
