@@ -3,7 +3,8 @@
 A pipeline whose stages are independent can run one of them in the background while the
 main thread runs another (``bayesmpc reproduce`` evaluates the models while the closed
 loops compile). :class:`Background` owns one worker process, started lazily with the
-``spawn`` method (a fresh interpreter: no state inherited from the parent). On Linux the
+``spawn`` method (a fresh interpreter: no state inherited from the parent) and one
+BLAS thread (:data:`SINGLE_THREAD_ENV`). On Linux the
 worker is killed when its parent dies, so a killed pipeline leaves no orphan writing into
 its directory (the worker is started by the thread that first calls :meth:`Background.start`
 or :meth:`Background.call`, which should be the one that owns the ``Background``). Without
@@ -16,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import multiprocessing
+import os
 import signal
 import sys
 import threading
@@ -23,6 +25,10 @@ from collections.abc import Callable
 from typing import Any
 
 _PR_SET_PDEATHSIG = 1
+
+SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+"""Environment of a worker process beside others: one BLAS/OpenMP thread each, so that two
+processes on two cores do not each start a thread per core."""
 
 
 class BackgroundStoppedError(RuntimeError):
@@ -93,7 +99,16 @@ class Background:
         """
         if self._pool is None:
             context = multiprocessing.get_context("spawn")
-            self._pool = context.Pool(1, initializer=_die_with_parent)
+            saved = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}
+            os.environ.update(SINGLE_THREAD_ENV)  # inherited by the spawned worker
+            try:
+                self._pool = context.Pool(1, initializer=_die_with_parent)
+            finally:
+                for key, value in saved.items():
+                    if value is None:
+                        os.environ.pop(key, None)
+                    else:
+                        os.environ[key] = value
         return self._pool
 
     def start(self, name: str, task: Callable[[], Any]) -> None:

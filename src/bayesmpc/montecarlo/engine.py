@@ -27,6 +27,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from bayesmpc.background import SINGLE_THREAD_ENV
 from bayesmpc.errors import ComputationError, SchedulerUnreachableError
 from bayesmpc.montecarlo.runlog import (
     RunLog,
@@ -45,7 +46,8 @@ MAX_ROUNDS = 3
 """Submission rounds: a task lost with its worker more often than the scheduler allows
 (``KilledWorker``) or cancelled with lost data is resubmitted in the next round."""
 
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+WORKER_ENV = dict(SINGLE_THREAD_ENV)
+"""Environment of every local Dask worker: one BLAS/OpenMP thread per worker process."""
 
 COMM_TIMEOUTS = {
     "distributed.comm.timeouts.tcp": "300s",
