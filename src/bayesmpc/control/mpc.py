@@ -349,11 +349,10 @@ class MPC:
         for relaxed in (False, True) if bounded_x1 else (False,):
             if relaxed:  # the failed solve's retry: x_1's state bounds removed
                 lbx[lay.x[1]], ubx[lay.x[1]] = -np.inf, np.inf
-            sol, st, w, sigma_plan, n_iter = self._solve_passes(
+            success, sol, st, w, sigma_plan, n_iter = self._solve_passes(
                 guess, lam_guess, params, lbx, ubx, stage_p, param_cov, t, passes
             )
             iterations += n_iter
-            success = bool(st.get("success", False)) and bool(np.all(np.isfinite(w)))
             if success:
                 break
         elapsed = time.perf_counter() - tic  # the whole step: set-up, plan terms and solves
@@ -412,11 +411,12 @@ class MPC:
         param_cov: np.ndarray | None,
         t: float,
         passes: int,
-    ) -> tuple[dict, dict, np.ndarray, np.ndarray | None, int]:
+    ) -> tuple[bool, dict, dict, np.ndarray, np.ndarray | None, int]:
         """Up to ``passes`` linearize-and-solve passes from ``guess``; stops at a failure.
 
-        Returns the last solution and solver statistics, its primal vector, the plan's
-        propagated covariance (``None`` if the NLP carries it) and the iteration count.
+        Returns whether the last pass succeeded, its solution and solver statistics, its
+        primal vector, the plan's propagated covariance (``None`` if the NLP carries it)
+        and the iteration count.
         ``params`` and the input bounds in ``lbx``/``ubx`` are updated in place.
         """
         ocp, lay = self.ocp, self.layout
@@ -449,7 +449,7 @@ class MPC:
                 break
             w0 = w
             lam_x0, lam_g0 = np.array(sol["lam_x"]).ravel(), np.array(sol["lam_g"]).ravel()
-        return sol, st, w, sigma_plan, iterations
+        return success, sol, st, w, sigma_plan, iterations
 
     def _sigma_scale(self) -> np.ndarray:
         assert self.ocp.propagation is not None
