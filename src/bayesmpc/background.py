@@ -27,8 +27,8 @@ from typing import Any
 _PR_SET_PDEATHSIG = 1
 
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-"""Environment of a worker process beside others: one BLAS/OpenMP thread each, so that two
-processes on two cores do not each start a thread per core."""
+"""The environment of a worker process beside others, with one BLAS/OpenMP thread each, so
+that two processes on two cores do not each start a thread per core."""
 
 
 class BackgroundStoppedError(RuntimeError):

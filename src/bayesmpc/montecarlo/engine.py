@@ -47,7 +47,7 @@ MAX_ROUNDS = 3
 (``KilledWorker``) or cancelled with lost data is resubmitted in the next round."""
 
 WORKER_ENV = dict(SINGLE_THREAD_ENV)
-"""Environment of every local Dask worker: one BLAS/OpenMP thread per worker process."""
+"""The environment of every local Dask worker, with one BLAS/OpenMP thread per process."""
 
 COMM_TIMEOUTS = {
     "distributed.comm.timeouts.tcp": "300s",
