@@ -82,12 +82,13 @@ class Background:
         """``fn(*args)`` in the worker process (inline when disabled); blocks until done."""
         if not self.enabled:
             return fn(*args)
+        label = getattr(fn, "__name__", repr(fn))
         if self._stop.is_set():
-            raise BackgroundStoppedError(f"{getattr(fn, '__name__', fn)!r} not started: closed")
+            raise BackgroundStoppedError(f"{label!r} not started: closed")
         pending = self._worker().apply_async(fn, args)
         while not pending.ready():
             if self._stop.is_set():
-                raise BackgroundStoppedError(f"{getattr(fn, '__name__', fn)!r} abandoned: closed")
+                raise BackgroundStoppedError(f"{label!r} abandoned: closed")
             pending.wait(self.poll_s)
         return pending.get()
 

@@ -337,6 +337,14 @@ def test_reproduce_cli_rejects_a_file_as_out(tmp_path: Path, capsys) -> None:
     assert "not a directory" in capsys.readouterr().err
 
 
+def test_reproduce_rejects_a_non_bool_overlap(tmp_path: Path) -> None:
+    from bayesmpc.case_studies.wwtp.reproduce import reproduce
+
+    with pytest.raises(TypeError, match="overlap must be a bool or None"):
+        reproduce(tmp_path / "run", overlap="yes", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
 def test_results_schema_documents_every_key() -> None:
     doc = (Path(__file__).parents[3] / "docs" / "results-schema.md").read_text()
     for key in [
