@@ -1,7 +1,8 @@
-"""Batched learned terms (matrix operations over all stages) against the per-stage SX path.
+"""Batched learned terms (NumPy matrix operations over all stages) against the SX path.
 
-Oracle: the existing SX expression of each model (``to_casadi``) and CasADi's own Jacobian
-of it, column by column; and the plan terms of a propagation without the batched form.
+Oracles: the SX expression of each model (``to_casadi``) and CasADi's own Jacobian of it,
+column by column; central finite differences of ``predict``; and the plan terms of a
+propagation without the batched form.
 """
 
 from __future__ import annotations
@@ -10,9 +11,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from bayesmpc import ExactGP, IndependentOutputs, PBPNetwork
+from bayesmpc import ExactGP, IndependentOutputs, PBPNetwork, SparseGP
 from bayesmpc.control.coarse import coarsened
 from bayesmpc.control.hybrid import HybridModel, state_features
+from bayesmpc.control.propagation import BatchedPlanTerms
 
 
 @pytest.fixture(scope="module")
@@ -30,44 +32,77 @@ def _columns(N: int) -> np.ndarray:
     return rng.uniform([-1.0, 0.0], [6.0, 70.0], size=(N, 2)).T  # (2, N), some outside
 
 
-def test_exact_gp_batch_equals_its_sx_expression_and_jacobian(gp_bundle) -> None:
+def _sx_terms(model, Zn: np.ndarray) -> list[np.ndarray]:
+    """Mean, Jacobian (column-major) and variance of ``to_casadi`` at each column."""
+    x = ca.SX.sym("x", Zn.shape[0])
+    m, v = model.to_casadi()(x)
+    one = ca.Function("one", [x], [m, ca.vec(ca.jacobian(m, x)), v])
+    cols = [[np.array(a).ravel() for a in one(Zn[:, k])] for k in range(Zn.shape[1])]
+    return [np.column_stack([c[i] for c in cols]) for i in range(3)]
+
+
+@pytest.fixture(scope="module")
+def sparse_gp() -> SparseGP:
+    rng = np.random.default_rng(7)
+    X = rng.uniform([0.0, 10.0], [5.0, 60.0], size=(60, 2))
+    y = np.sin(X[:, 0]) + 0.02 * X[:, 1] + 0.05 * rng.normal(size=60)
+    return SparseGP(n_inducing=8, n_restarts=0).fit(X, y)
+
+
+@pytest.fixture(scope="module")
+def bnn() -> PBPNetwork:
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(30, 2))
+    return PBPNetwork(hidden=(5,), n_epochs=2).fit(X, X[:, 1] ** 2)
+
+
+def test_gp_gradients_equal_their_sx_expression_and_jacobian(gp_bundle, sparse_gp) -> None:
     Zn = _columns(9)
-    Z = ca.MX.sym("Z", 2, Zn.shape[1])
-    for gp in gp_bundle.models:
-        mean, grad, var = (np.array(v) for v in ca.Function("b", [Z], list(gp.casadi_batch(Z)))(Zn))
-        x = ca.SX.sym("x", 2)
-        m, v = gp.to_casadi()(x)
-        one = ca.Function("one", [x], [m, ca.jacobian(m, x).T, v])
-        for k in range(Zn.shape[1]):
-            m_k, g_k, v_k = (np.array(a).ravel() for a in one(Zn[:, k]))
-            np.testing.assert_allclose(mean[:, k], m_k, rtol=1e-10, atol=1e-10)
-            np.testing.assert_allclose(grad[:, k], g_k, rtol=1e-8, atol=1e-10)
-            np.testing.assert_allclose(var[:, k], v_k, rtol=1e-8, atol=1e-12)
+    for model in (*gp_bundle.models, sparse_gp):
+        assert model.fast_batch
+        mean, grad, var = model.predict_with_gradient(Zn.T)
+        m_sx, g_sx, v_sx = _sx_terms(model, Zn)
+        np.testing.assert_allclose(mean, m_sx[0], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(grad.T, g_sx, rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(var, v_sx[0], rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose((mean, var), model.predict(Zn.T), rtol=1e-12, atol=1e-12)
+
+
+def test_gp_gradient_matches_finite_differences(gp_bundle) -> None:
+    gp, X = gp_bundle.models[1], _columns(4).T
+    _, grad, _ = gp.predict_with_gradient(X)
+    for j, h in enumerate((1e-5, 1e-4)):
+        step = np.zeros(2)
+        step[j] = h
+        fd = (gp.predict(X + step)[0] - gp.predict(X - step)[0]) / (2 * h)
+        np.testing.assert_allclose(grad[:, j], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_the_generic_gradient_is_the_mapped_sx_expression(bnn) -> None:
+    assert not bnn.fast_batch
+    Zn = _columns(4) / 30.0
+    got = bnn.predict_with_gradient(Zn.T)
+    want = _sx_terms(bnn, Zn)
+    np.testing.assert_allclose(got[0], want[0][0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[1].T, want[1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got[2], want[2][0], rtol=1e-12, atol=1e-12)
+
+
+def test_predict_with_gradient_checks_its_input(bnn) -> None:
+    with pytest.raises(ValueError, match="X"):
+        bnn.predict_with_gradient(np.zeros((3, 5)))
 
 
 def test_bundle_batch_stacks_outputs_and_column_major_jacobians(gp_bundle) -> None:
     Zn = _columns(5)
-    Z = ca.MX.sym("Z", 2, 5)
-    mean, jac, var = (
-        np.array(v) for v in ca.Function("b", [Z], list(gp_bundle.casadi_batch(Z)))(Zn)
-    )
-    x = ca.SX.sym("x", 2)
-    m, v = gp_bundle.to_casadi()(x)
-    one = ca.Function("one", [x], [m, ca.vec(ca.jacobian(m, x)), v])
-    for k in range(5):
-        m_k, j_k, v_k = (np.array(a).ravel() for a in one(Zn[:, k]))
-        np.testing.assert_allclose(mean[:, k], m_k, rtol=1e-10, atol=1e-10)
-        np.testing.assert_allclose(jac[:, k], j_k, rtol=1e-8, atol=1e-10)
-        np.testing.assert_allclose(var[:, k], v_k, rtol=1e-8, atol=1e-12)
+    assert gp_bundle.fast_batch
+    got = gp_bundle.batch_terms(Zn)
+    for g, w in zip(got, _sx_terms(gp_bundle, Zn), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-10)
 
 
-def test_a_model_without_batched_form_gives_none() -> None:
-    rng = np.random.default_rng(5)
-    X = rng.normal(size=(30, 2))
-    gp = ExactGP(n_restarts=0).fit(X, X[:, 0])
-    bnn = PBPNetwork(hidden=(5,), n_epochs=2).fit(X, X[:, 1])
-    assert bnn.casadi_batch(ca.MX.sym("Z", 2, 3)) is None
-    assert IndependentOutputs([gp, bnn], ("a", "b")).casadi_batch(ca.MX.sym("Z", 2, 3)) is None
+def test_a_bundle_is_fast_only_if_every_output_is(gp_bundle, bnn) -> None:
+    assert not IndependentOutputs([gp_bundle.models[0], bnn], ("a", "b")).fast_batch
 
 
 def _hybrid(bundle: IndependentOutputs, batch: bool) -> HybridModel:
@@ -79,7 +114,7 @@ def _hybrid(bundle: IndependentOutputs, batch: bool) -> HybridModel:
         B=np.array([[1.0, 0.0], [0.3, 1.0]]),
         sigma_w=np.array([0.1, 0.2]),
         feature_map=state_features(2, 1),
-        mismatch_batch=bundle.casadi_batch if batch else None,
+        mismatch_batch=bundle.batch_terms if batch else None,
     )
 
 
@@ -98,7 +133,7 @@ def test_batched_plan_terms_equal_the_per_stage_ones(gp_bundle, multiplicity) ->
     U = rng.uniform(0.0, 2.0, size=(1, N))
     P = rng.uniform(5000.0, 6000.0, size=(1, N))
     reference, batched = (prop.plan_terms(N)(X, U, P) for prop in props)
-    assert "batch" in props[1].plan_terms(N).function.name()
+    assert isinstance(props[1].plan_terms(N), BatchedPlanTerms)
     for got, want in zip(batched, reference, strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-10)
 

@@ -168,7 +168,8 @@ def test_first_guess_is_the_models_rollout_over_the_stages() -> None:
 
 
 def test_joined_plan_terms_equal_each_segments_terms() -> None:
-    """One compiled call per step gives what each multiplicity's mapped terms give."""
+    """One call per step gives what each multiplicity's mapped terms give, also for
+    parameters given as one column (the same at every stage)."""
     z = ca.SX.sym("z")
     learned = ca.Function("d", [z], [0.01 * z**2, 1e-3 + 1e-3 * z**2], ["x"], ["mean", "var"])
     model = HybridModel(_linear(0.9), learned, np.eye(1), np.array([0.01]), state_features(1, 1))
@@ -187,3 +188,32 @@ def test_joined_plan_terms_equal_each_segments_terms() -> None:
     ]
     for i, out in enumerate(joined):
         np.testing.assert_allclose(out, np.hstack([seg[i] for seg in per_segment]), rtol=1e-12)
+    one_column = mpc._terms_fn(X, U, P[:, :1])
+    np.testing.assert_allclose(one_column[-2], mpc._terms_fn(X, U, np.tile(P[:, :1], 8))[-2])
+
+
+def test_the_warm_start_moves_one_interval_in_time() -> None:
+    """Uniform grid: the plain shift by one stage. Coarse grid (1, 1, 3, 3): states are
+    interpolated at their times one interval later, inputs held from the stage the new
+    one starts in, except where the resolution changes; the end is held."""
+    kw = dict(WEIGHTS, x_lb=[-10.0], x_ub=[10.0])
+    uniform = MPC(TrackingOCP(step=_linear(0.5), horizon=3, **kw), 1.0, [0.0], [0.0])
+    w = np.arange(uniform.layout.n_w, dtype=float)
+    lay = uniform.layout
+    shifted = uniform._shift(w)
+    assert shifted[lay.x.ravel()].tolist() == [*w[lay.x.ravel()][1:], w[lay.x.ravel()][-1]]
+    assert shifted[lay.u.ravel()].tolist() == [*w[lay.u.ravel()][1:], w[lay.u.ravel()][-1]]
+    coarse = MPC(
+        TrackingOCP(step=_linear(0.5), horizon=4, stage_steps=(1, 1, 3, 3), **kw),
+        1.0, [0.0], [0.0],
+    )  # fmt: skip
+    lay = coarse.layout
+    w = np.zeros(lay.n_w)
+    w[lay.x.ravel()] = [0.0, 1.0, 2.0, 5.0, 8.0]  # x = t at the node times 0, 1, 2, 5, 8
+    w[lay.u.ravel()] = [10.0, 11.0, 12.0, 13.0]
+    shifted = coarse._shift(w)
+    # nodes at 1, 2, 3, 6, 8 (held): x = t there
+    assert shifted[lay.x.ravel()].tolist() == pytest.approx([1.0, 2.0, 3.0, 6.0, 8.0])
+    # stage 0 starts at 1 (in stage 1), stage 1 ends the fine part (kept), 2 starts at 3
+    # (in stage 2), 3 at 6 (in stage 3)
+    assert shifted[lay.u.ravel()].tolist() == [11.0, 11.0, 12.0, 13.0]

@@ -23,6 +23,7 @@ beyond a short horizon.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import TypeVar
 
 import casadi as ca
@@ -145,17 +146,21 @@ def coarsened(model: M, m: int) -> M:
     )
 
 
-def join_stagewise(parts: list[tuple[int, int, ca.Function]]) -> ca.Function:
-    """One function of whole-horizon columns from per-segment mapped functions.
+class StagewiseTerms:
+    """One callable of whole-horizon columns from per-segment plan-terms callables.
 
     ``parts`` are ``(start, stop, fn)`` covering stages ``0 … N−1`` in order, each ``fn``
     mapping the columns ``start:stop`` of every input to the same columns of every
-    output (e.g. :meth:`CovariancePropagation.plan_terms` of each multiplicity). The
-    result is a single call per step (MX, so compiled parts stay calls).
+    output (e.g. :meth:`CovariancePropagation.plan_terms` of each multiplicity).
+    Inputs of one column (the same at every stage) are passed to every part as they are.
     """
-    first = parts[0][2]
-    horizon = parts[-1][1]
-    args = [ca.MX.sym(first.name_in(i), first.size1_in(i), horizon) for i in range(first.n_in())]
-    outs = [fn.call([a[:, start:stop] for a in args]) for start, stop, fn in parts]
-    joined = [ca.horzcat(*[o[i] for o in outs]) for i in range(first.n_out())]
-    return ca.Function("plan_terms_joined", args, joined)
+
+    def __init__(self, parts: list[tuple[int, int, Callable[..., tuple[np.ndarray, ...]]]]):
+        self.parts = parts
+
+    def __call__(self, *args: np.ndarray) -> tuple[np.ndarray, ...]:
+        outs = [
+            fn(*[a if a.ndim < 2 or a.shape[1] == 1 else a[:, start:stop] for a in args])
+            for start, stop, fn in self.parts
+        ]
+        return tuple(np.hstack(cols) for cols in zip(*outs, strict=True))

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from bayesmpc.control.propagation import CovariancePropagation
+from bayesmpc.control.propagation import CovariancePropagation, MismatchBatch
 
 
 def state_features(nx: int, nu: int) -> ca.Function:
@@ -40,10 +39,11 @@ class HybridModel:
     corrections) and a latent variance (those units squared); ``feature_map(x, u)``
     builds the features; ``sigma_w`` is the diagonal of Σ^w (process-noise variances in
     the mismatch space, units squared). ``B`` (nx × nd) maps the mismatch to the states.
-    ``mismatch_batch`` (optional, e.g. :meth:`IndependentOutputs.casadi_batch`) gives
-    the same mean, its Jacobian and the variance at many feature columns at once, as
-    matrix operations: the MPC then evaluates the learned terms along its plan with it
-    (much faster for an exact GP of hundreds of points); it may return ``None``.
+    ``mismatch_batch`` (optional, e.g. :meth:`IndependentOutputs.batch_terms`) gives
+    the same mean, its Jacobian and the variance at many feature columns at once, on
+    NumPy arrays (:data:`~bayesmpc.control.propagation.MismatchBatch`): the MPC then
+    evaluates the learned terms along its plan with it (much faster for an exact GP of
+    hundreds of points, whose CasADi expression spells out every scalar product).
 
     Example
     -------
@@ -66,7 +66,7 @@ class HybridModel:
     B: np.ndarray
     sigma_w: np.ndarray
     feature_map: ca.Function
-    mismatch_batch: Callable[[ca.MX], tuple[ca.MX, ca.MX, ca.MX] | None] | None = None
+    mismatch_batch: MismatchBatch | None = None
 
     def __post_init__(self) -> None:
         nx, nu = self.nominal.size1_in(0), self.nominal.size1_in(1)
@@ -85,7 +85,7 @@ class HybridModel:
             raise ValueError("feature_map must take (x, u) of the nominal model's sizes")
         if self.mismatch_batch is not None and not callable(self.mismatch_batch):
             raise TypeError(
-                "mismatch_batch must be a callable Z (MX) -> (mean, jac, var) or None, got "
+                "mismatch_batch must be a callable Z (ndarray) -> (mean, jac, var) or None, got "
                 f"{type(self.mismatch_batch).__name__}"
             )
 

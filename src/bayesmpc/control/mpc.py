@@ -11,12 +11,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from bayesmpc.control.coarse import join_stagewise, segments
-from bayesmpc.control.compile import BufferedFunction
+from bayesmpc.control.coarse import StagewiseTerms, segments
 from bayesmpc.control.ocp import TrackingOCP, transcribe
 from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
@@ -432,7 +432,7 @@ class MPC:
                     params[lay.p_lin] = np.vstack([mean_d, jac_d, z]).T.ravel()
                 if ocp.propagation is not None and not ocp.covariance_in_nlp:
                     sigma_plan = ocp.propagation.rollout_from_terms(
-                        A, var_d, self._sigma0_vech(), E, param_cov
+                        A, var_d, self._sigma0_vech(), E, param_cov, jit=self.jit
                     )
                     std = self._soft_std(sigma_plan)
                     self._tighten_inputs(sigma_plan, lbx, ubx)
@@ -483,6 +483,10 @@ class MPC:
         needs_sigma = ocp.propagation is not None and not ocp.covariance_in_nlp
         if ocp.linearized is None and not needs_sigma:
             return None
+        if needs_sigma:  # built (and compiled) now, not in the first step
+            assert ocp.propagation is not None
+            for n_params in {0, ocp.np if self.disturbance is not None else 0}:
+                ocp.propagation.rollout_function(ocp.horizon, n_params, self.jit)
         parts = []
         for m, start, stop in segments(ocp.steps):
             _, prop, lin = ocp.stage_models(m)
@@ -490,7 +494,7 @@ class MPC:
             parts.append((start, stop, prop.plan_terms(stop - start, jit=self.jit)))
         if len(parts) == 1:
             return parts[0][2]
-        return BufferedFunction(join_stagewise([(a, b, fn.function) for a, b, fn in parts]))
+        return StagewiseTerms(parts)
 
     def _plan_terms(self, w0: np.ndarray, stage_p: np.ndarray) -> tuple[np.ndarray, ...] | None:
         """Learned mean, Jacobian, variance and closed-loop Jacobians along the initial guess.
@@ -571,22 +575,55 @@ class MPC:
             ubg[lay.g_soft_hi] = hi / scale
         return lbg, ubg
 
-    @staticmethod
-    def _shift_by(v: np.ndarray, blocks: tuple[np.ndarray, ...]) -> np.ndarray:
-        """Shift each per-stage index block of ``v`` one stage forward (last stage repeated)."""
+    def _shift_by(self, v: np.ndarray, blocks: tuple[np.ndarray, ...]) -> np.ndarray:
+        """The per-stage index blocks of ``v`` moved one sampling interval forward.
+
+        Node blocks (N+1 rows: states, slacks, covariances and their multipliers) are
+        interpolated linearly in time at the nodes' new times, stage blocks (N rows:
+        inputs, dynamics multipliers) held from the stage the new one starts in; past the
+        horizon's end the last value is held. On a uniform grid this is the plain shift
+        by one stage; with coarse stages it keeps each value at its time instead of
+        moving a coarse stage's value one whole coarse stage earlier.
+        """
         v = v.copy()
+        (j_node, w_node), j_stage = self._shift_map
+        N = self.ocp.horizon
         for idx in blocks:
-            if idx.size and len(idx) > 1:
-                v[idx[:-1].ravel()] = v[idx[1:].ravel()]
+            if not idx.size or len(idx) < 2:
+                continue
+            old = v[idx.ravel()].reshape(idx.shape)
+            if len(idx) == N + 1:
+                w = w_node[:, None] if idx.ndim > 1 else w_node
+                new = (1.0 - w) * old[j_node] + w * old[j_node + 1]
+            else:
+                new = old[j_stage]
+            v[idx.ravel()] = new.ravel()
         return v
 
+    @cached_property
+    def _shift_map(self) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
+        """Where each node and stage is one interval later: ``((j, w), j_stage)`` with
+        node k's new value ``(1 − w_k) old[j_k] + w_k old[j_k + 1]`` and stage k's
+        ``old[j_stage_k]``."""
+        t = np.asarray(self.ocp.node_offsets, dtype=float)  # in sampling intervals
+        N = self.ocp.horizon
+        target = np.minimum(t + 1.0, t[-1])
+        j = np.clip(np.searchsorted(t, target, side="right") - 1, 0, N - 1)
+        w = (target - t[j]) / (t[j + 1] - t[j])
+        j_stage = np.clip(np.searchsorted(t[:-1], target[:-1], side="right") - 1, 0, N - 1)
+        # where the grid changes resolution the plan's input is shaped by the grid, not by
+        # time (the last fine stage's input differs from the coarse one after it): keep it
+        steps = np.asarray(self.ocp.steps)
+        j_stage = np.where(steps[j_stage] != steps, np.arange(N), j_stage)
+        return (j, w), j_stage
+
     def _shift(self, w: np.ndarray) -> np.ndarray:
-        """Shift a primal (or bound-multiplier) vector one stage forward."""
+        """Shift a primal (or bound-multiplier) vector one sampling interval forward."""
         lay = self.layout
         return self._shift_by(w, (lay.x, lay.u, lay.s, lay.sigma))
 
     def _shift_g(self, lam_g: np.ndarray) -> np.ndarray:
-        """Shift the constraint multipliers one stage forward."""
+        """Shift the constraint multipliers one sampling interval forward."""
         lay = self.layout
         return self._shift_by(lam_g, (lay.g_dyn, lay.g_soft_lo, lay.g_soft_hi))
 

@@ -31,6 +31,31 @@ import numpy as np
 
 from bayesmpc.control.compile import BufferedFunction
 
+MismatchBatch = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+"""Learned terms at feature columns ``Z`` (nz, N): means (nd, N), Jacobians (nd·nz, N,
+column-major nd × nz per column) and latent variances (nd, N), e.g.
+:meth:`~bayesmpc.IndependentOutputs.batch_terms`."""
+
+PlanTerms = Callable[..., tuple[np.ndarray, ...]]
+"""``(X, U, P) -> (mean_d, jac_d, z, var_d, A, E)``, see
+:meth:`CovariancePropagation.plan_terms`."""
+
+
+class BatchedPlanTerms:
+    """Plan terms whose learned part is a batched NumPy evaluation (``mismatch_batch``):
+    compiled features, the batch at all stages, compiled nominal Jacobians."""
+
+    def __init__(
+        self, features: BufferedFunction, batch: MismatchBatch, jacobians: BufferedFunction
+    ) -> None:
+        self.features, self.batch, self.jacobians = features, batch, jacobians
+
+    def __call__(self, X: np.ndarray, U: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, ...]:
+        (Z,) = self.features(X, U)
+        mean_d, jac_d, var_d = (np.asarray(a, dtype=float) for a in self.batch(Z))
+        A, E = self.jacobians(X, U, P, jac_d)
+        return mean_d, jac_d, Z, var_d, A, E
+
 
 def vech_indices(n: int) -> list[tuple[int, int]]:
     """(row, col) pairs of the lower triangle of an ``n`` × ``n`` matrix, column by column.
@@ -100,7 +125,7 @@ class CovariancePropagation:
     feature_map: ca.Function
     K: np.ndarray | None = None
     variance_floor: float = 1e-9
-    mismatch_batch: Callable[[ca.MX], tuple[ca.MX, ca.MX, ca.MX] | None] | None = None
+    mismatch_batch: MismatchBatch | None = None
 
     @property
     def nx(self) -> int:
@@ -150,8 +175,8 @@ class CovariancePropagation:
         object.__setattr__(self, "_function", fn)
         return fn
 
-    def plan_terms(self, horizon: int, jit: bool = False) -> BufferedFunction:
-        """Per-stage terms along a plan, one mapped call (optionally JIT-compiled).
+    def plan_terms(self, horizon: int, jit: bool = False) -> PlanTerms:
+        """Per-stage terms along a plan, one batched call (optionally JIT-compiled).
 
         ``(X (nx,N), U (nu,N), P (np,N)) -> (mean_d (nd,N), jac_d (nd·nz,N), z (nz,N),
         var_d (nd,N), A (nx·nx,N), E (nx·np,N))``: the learned mean, its Jacobian with
@@ -159,14 +184,47 @@ class CovariancePropagation:
         closed-loop state Jacobian ``A = ∇_x (f + B μ_d)`` (+ ``∇_u (…) K``) and the
         parameter Jacobian ``E = ∂f/∂p``, column-major. ``P`` may also be one column,
         the same parameters at every stage.
+
+        With :attr:`mismatch_batch` the learned terms are its NumPy evaluation at all
+        stages at once (matrix products), between two compiled calls (the features;
+        the nominal Jacobians); otherwise one SX stage with the learned model inlined is
+        mapped, so that a compiled version loops over the stages in C.
         """
         key = f"_plan_terms_{horizon}_{jit}"
         cached = self.__dict__.get(key)
         if cached is not None:
             return cached
-        from bayesmpc.control.compile import BufferedFunction, maybe_jit
+        from bayesmpc.control.compile import maybe_jit
 
-        fn = BufferedFunction(maybe_jit(self._mapped_plan_terms(horizon), jit))  # NumPy I/O
+        n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
+        x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
+        z = self.feature_map(x, u)
+        nd, nz = self.B.shape[1], z.numel()
+        fn: PlanTerms
+        if self.mismatch_batch is not None:
+            jac = ca.SX.sym("jac", nd * nz)
+            features = ca.Function("plan_features", [x, u], [z]).map(horizon)
+            jacobians = ca.Function(
+                "plan_jacobians",
+                [x, u, p, jac],
+                self._stage_jacobians(x, u, p, ca.reshape(jac, nd, nz)),
+            ).map(horizon)
+            fn = BatchedPlanTerms(
+                BufferedFunction(maybe_jit(features, jit)),
+                self.mismatch_batch,
+                BufferedFunction(maybe_jit(jacobians, jit)),
+            )
+        else:
+            zs = ca.SX.sym("z", nz)
+            mean_s, var_s = self.mismatch(zs)
+            learned = ca.Function("learned_terms", [zs], [mean_s, ca.jacobian(mean_s, zs), var_s])
+            mean_d, jac_d, var_d = learned(z)
+            stage = ca.Function(
+                "plan_stage",
+                [x, u, p],
+                [mean_d, ca.vec(jac_d), z, var_d, *self._stage_jacobians(x, u, p, jac_d)],
+            )
+            fn = BufferedFunction(maybe_jit(stage.map(horizon), jit))  # NumPy I/O
         object.__setattr__(self, key, fn)
         return fn
 
@@ -179,48 +237,9 @@ class CovariancePropagation:
             A = A + (ca.jacobian(f, u) + B @ J @ ca.jacobian(z, u)) @ ca.DM(self.K)
         return ca.vec(A), ca.vec(ca.jacobian(f, p))
 
-    def _mapped_plan_terms(self, horizon: int) -> ca.Function:
-        """The function of :meth:`plan_terms`, before compilation.
-
-        With :attr:`mismatch_batch` the learned terms are its matrix operations over all
-        stages at once and only the nominal Jacobians are mapped per stage. Otherwise one
-        SX stage (the learned model inlined) is mapped, so that a compiled version loops
-        over the stages in C with no virtual-machine call per stage (2.4x faster for the
-        case study's GP than a compiled learned model called from an MX map).
-        """
-        n, nu, npar = self.nx, self.nominal.size1_in(1), self.nominal.size1_in(2)
-        x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
-        z = self.feature_map(x, u)
-        nd, nz = self.B.shape[1], z.numel()
-        if self.mismatch_batch is not None:
-            X, U = ca.MX.sym("X", n, horizon), ca.MX.sym("U", nu, horizon)
-            P = ca.MX.sym("P", npar, horizon)
-            Z = ca.Function("plan_features", [x, u], [z]).map(horizon)(X, U)
-            terms = self.mismatch_batch(Z)
-            if terms is not None:
-                mean_d, jac_d, var_d = terms
-                jac = ca.SX.sym("jac", nd * nz)
-                rest = ca.Function(
-                    "plan_jacobians",
-                    [x, u, p, jac],
-                    self._stage_jacobians(x, u, p, ca.reshape(jac, nd, nz)),
-                )
-                A, E = rest.map(horizon)(X, U, P, jac_d)
-                return ca.Function(
-                    f"plan_terms_batch_{horizon}", [X, U, P], [mean_d, jac_d, Z, var_d, A, E]
-                )
-        zs = ca.SX.sym("z", nz)
-        mean_s, var_s = self.mismatch(zs)
-        learned = ca.Function("learned_terms", [zs], [mean_s, ca.jacobian(mean_s, zs), var_s])
-        mean_d, jac_d, var_d = learned(z)
-        stage = ca.Function(
-            "plan_stage",
-            [x, u, p],
-            [mean_d, ca.vec(jac_d), z, var_d, *self._stage_jacobians(x, u, p, jac_d)],
-        )
-        return stage.map(horizon)
-
-    def rollout_function(self, horizon: int, n_params: int = 0) -> BufferedFunction:
+    def rollout_function(
+        self, horizon: int, n_params: int = 0, jit: bool = False
+    ) -> BufferedFunction:
         """The covariance recursion along a plan from its per-stage terms, built once.
 
         ``(A (nx·nx, N), var_d (nd, N), vech Σ_0) -> vech Σ_0..N (n_vech, N+1)``; with
@@ -232,9 +251,10 @@ class CovariancePropagation:
 
         ``c_k = C_k[:, k]`` (the state's covariance with the stage's own parameter), which
         is ``G_k Σ_P G_kᵀ`` for ``x_k = … + G_k p`` at O(N²) instead of O(N³) operations.
-        One expanded SX function (no per-stage Python loop at run time).
+        One expanded SX function (no per-stage Python loop at run time), compiled with
+        ``jit``.
         """
-        key = f"_rollout_{horizon}_{n_params}"
+        key = f"_rollout_{horizon}_{n_params}_{jit}"
         cached = self.__dict__.get(key)
         if cached is not None:
             return cached
@@ -262,8 +282,10 @@ class CovariancePropagation:
             else:
                 out.append(vech(S))
         inputs = [A, var, s0, E, SP] if q else [A, var, s0]
+        from bayesmpc.control.compile import maybe_jit
+
         fn = ca.Function("sigma_rollout", inputs, [ca.horzcat(*out)]).expand()
-        fn = BufferedFunction(fn)
+        fn = BufferedFunction(maybe_jit(fn, jit))
         object.__setattr__(self, key, fn)
         return fn
 
@@ -274,14 +296,16 @@ class CovariancePropagation:
         sigma0_vech: np.ndarray,
         E: np.ndarray | None = None,
         param_cov: np.ndarray | None = None,
+        jit: bool = False,
     ) -> np.ndarray:
         """Σ_0..N (N+1, n_vech) from per-stage ``A`` (nx·nx, N) and ``var_d`` (nd, N).
 
         With ``E`` (nx·np, N) and ``param_cov`` (N·np, N·np, stage-major) the
-        covariance of uncertain, correlated stage parameters is added.
+        covariance of uncertain, correlated stage parameters is added. ``jit`` compiles
+        the recursion (:meth:`rollout_function`).
         """
         N = A.shape[1]
         if E is None or param_cov is None or not np.any(param_cov):
-            return self.rollout_function(N)(A, var_d, sigma0_vech)[0].T
-        fn = self.rollout_function(N, E.shape[0] // self.nx)
+            return self.rollout_function(N, jit=jit)(A, var_d, sigma0_vech)[0].T
+        fn = self.rollout_function(N, E.shape[0] // self.nx, jit)
         return fn(A, var_d, sigma0_vech, E, param_cov)[0].T

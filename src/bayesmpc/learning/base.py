@@ -59,7 +59,7 @@ class Regressor(abc.ABC):
     def __init__(self) -> None:
         self._fitted = False
         self._n_features: int | None = None
-        self._casadi_cache: dict[bool, ca.Function] = {}
+        self._casadi_cache: dict[bool | str, ca.Function] = {}
 
     # -- public API -------------------------------------------------------------------
     @classmethod
@@ -139,17 +139,41 @@ class Regressor(abc.ABC):
             )
         return self._casadi_cache[include_noise]
 
-    def casadi_batch(self, Z: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX] | None:
-        """Latent mean (1, N), its gradient (d, N) and latent variance (1, N) at the N
-        columns of ``Z`` (d, N, original units), as dense matrix operations on MX.
+    def predict_with_gradient(self, X: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Latent mean (n,), its gradient (n, d) and latent variance (n,) at inputs ``X``
+        (n, d), original units (gradient: output units per input unit).
 
-        Equal to :meth:`to_casadi` and its Jacobian column by column, for models whose
-        prediction is a few matrix products (an exact GP: the kernel matrix against the
-        training points, O(n N) memory, where the SX expression of :meth:`to_casadi`
-        spells out O(n²) scalar operations per column). ``None`` (the default): the
-        model has no batched form; the caller uses :meth:`to_casadi`.
+        Equal to :meth:`to_casadi` and its Jacobian row by row, evaluated in one batch: the
+        MPC evaluates the learned terms along its whole plan with it at every step
+        (:class:`~bayesmpc.HybridModel`'s ``mismatch_batch``) when :attr:`fast_batch`.
+        The exact and sparse GPs compute it with NumPy (matrix products), much faster
+        than their scalar CasADi expression for hundreds of points; other models get
+        the mapped CasADi expression and its Jacobian.
+
+        Example
+        -------
+        >>> import numpy as np
+        >>> from bayesmpc import ExactGP
+        >>> X = np.linspace(0.0, 1.0, 20)[:, None]
+        >>> gp = ExactGP(n_restarts=0).fit(X, 3.0 * X[:, 0])
+        >>> mean, grad, var = gp.predict_with_gradient(np.array([[0.5]]))
+        >>> round(float(mean[0]), 2), round(float(grad[0, 0]), 1), var.shape
+        (1.5, 3.0, (1,))
         """
-        return None
+        self._require_fitted()
+        X = as_finite_array("X", X, ndim=2, shape=(None, self.n_features))
+        return self._predict_with_gradient(X)
+
+    def _predict_with_gradient(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Generic :meth:`predict_with_gradient`: the CasADi expression, mapped over rows."""
+        fn = self._casadi_cache.get("gradient")
+        if fn is None:
+            x = ca.SX.sym("x", self.n_features)
+            mean, var = self._casadi_expr(x)
+            fn = ca.Function("predict_gradient", [x], [mean, ca.jacobian(mean, x).T, var])
+            self._casadi_cache["gradient"] = fn
+        mean, grad, var = fn.map(X.shape[0])(X.T)
+        return np.array(mean).ravel(), np.array(grad).T, np.array(var).ravel()
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready description of the fitted model (hyperparameters, sizes)."""
@@ -193,6 +217,10 @@ class Regressor(abc.ABC):
 
     # -- to implement -----------------------------------------------------------------
     min_points: ClassVar[int] = 2
+
+    fast_batch: ClassVar[bool] = False
+    """Whether :meth:`predict_with_gradient` is a few matrix products (the GPs), faster
+    along an MPC plan than the compiled per-stage CasADi expression."""
 
     @abc.abstractmethod
     def _fit(self, X: np.ndarray, y: np.ndarray) -> None:

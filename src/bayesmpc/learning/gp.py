@@ -346,8 +346,37 @@ class _GPBase(Regressor):
         return self._fit_seconds
 
     # -- prediction in original units ----------------------------------------------------
-    def _predict_std(self, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    fast_batch: ClassVar[bool] = True
+
+    def _kernel_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The points the prediction's kernel vector is taken against (standardized, (n,
+        d)) and the weights of the mean, ``mean = k(x, points) @ weights``."""
         raise NotImplementedError
+
+    def _variance_std(self, Ks: np.ndarray) -> np.ndarray:
+        """Latent variance (standardized) from the kernel rows ``Ks`` (m, n) of m inputs."""
+        raise NotImplementedError
+
+    def _predict_std(self, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        points, weights = self._kernel_points()
+        Ks = se_ard(Xs, points, self._lengthscales, self._sf2)
+        return Ks @ weights, self._variance_std(Ks)
+
+    def _predict_with_gradient(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """NumPy :meth:`predict_with_gradient`: with ``k_i = σ_f² exp(−½ Σ_j (x_j −
+        p_ij)²/ℓ_j²)`` the mean ``Σ_i a_i k_i`` has the gradient ``Σ_i a_i k_i (p_i −
+        x)/ℓ²`` (standardized units, then scaled to original ones)."""
+        assert self._x_scaler is not None and self._y_scaler is not None
+        Xs = self._x_scaler.transform(X)
+        points, weights = self._kernel_points()
+        Ks = se_ard(Xs, points, self._lengthscales, self._sf2)
+        mean = Ks @ weights
+        ell2 = np.asarray(self._lengthscales, dtype=float) ** 2
+        grad = ((Ks * weights) @ points - Xs * mean[:, None]) / ell2
+        var = np.maximum(self._variance_std(Ks), VARIANCE_FLOOR * self._sf2)
+        ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
+        sd = np.asarray(self._x_scaler.scale, dtype=float)
+        return mean * ys + ym, grad * (ys / sd), var * (ys * ys)
 
     def _casadi_std(self, xs: ca.SX) -> tuple[ca.SX, ca.SX]:
         raise NotImplementedError
@@ -536,44 +565,17 @@ class ExactGP(_GPBase):
         self._n_train = n
         self._lml = float(-0.5 * ys @ self._alpha - np.log(np.diag(L)).sum() - 0.5 * n * _LOG_2PI)
 
-    def _predict_std(self, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        Ks = se_ard(Xs, self._X_train, self._lengthscales, self._sf2)
+    def _kernel_points(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._X_train, self._alpha
+
+    def _variance_std(self, Ks: np.ndarray) -> np.ndarray:
         W = Ks @ self._L_inv.T
-        return Ks @ self._alpha, self._sf2 - np.einsum("ij,ij->i", W, W)
+        return self._sf2 - np.einsum("ij,ij->i", W, W)
 
     def _casadi_std(self, xs: ca.SX) -> tuple[ca.SX, ca.SX]:
         k = se_ard_sx(xs, self._X_train, self._lengthscales, self._sf2)
         w = ca.mtimes(lower_triangular_dm(self._L_inv), k)
         return ca.dot(k, ca.DM(self._alpha)), self._sf2 - ca.dot(w, w)
-
-    def casadi_batch(self, Z: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX]:
-        """See :meth:`Regressor.casadi_batch`: the kernel matrix between the training
-        points and the columns of ``Z``, then ``αᵀK``, ``σ_f² − ‖L⁻¹K‖²`` column-wise
-        and the mean's gradient ``diag(1/ℓ) (Pᵀ(α ∘ K) − S ∘ μ)`` (``P``, ``S``: points
-        and columns scaled by the length scales)."""
-        self._require_fitted()
-        assert self._x_scaler is not None and self._y_scaler is not None
-        d, N = Z.shape
-        ell = np.asarray(self._lengthscales, dtype=float)
-        mu, sd = np.asarray(self._x_scaler.mean), np.asarray(self._x_scaler.scale)
-        S = ca.mtimes(ca.DM(np.diag(1.0 / (sd * ell))), Z - ca.repmat(ca.DM(mu), 1, N))
-        P = self._X_train / ell
-        n = P.shape[0]
-        r2 = (
-            ca.repmat(ca.DM(np.sum(P * P, axis=1)), 1, N)
-            + ca.repmat(ca.sum1(S * S), n, 1)
-            - 2.0 * ca.mtimes(ca.DM(P), S)
-        )
-        K = self._sf2 * ca.exp(-0.5 * ca.fmax(r2, 0.0))
-        alpha = ca.DM(self._alpha)
-        mean = ca.mtimes(alpha.T, K)
-        W = ca.mtimes(lower_triangular_dm(self._L_inv), K)
-        var = ca.fmax(self._sf2 - ca.sum1(W * W), VARIANCE_FLOOR * self._sf2)
-        AK = K * ca.repmat(alpha, 1, N)
-        grad = ca.mtimes(ca.DM(P.T), AK) - S * ca.repmat(mean, d, 1)
-        ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
-        grad = ca.mtimes(ca.DM(np.diag(ys / (sd * ell))), grad)
-        return mean * ys + ym, grad, var * (ys * ys)
 
     def _summary(self) -> dict[str, Any]:
         return {

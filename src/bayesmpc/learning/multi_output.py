@@ -137,21 +137,28 @@ class IndependentOutputs:
             )
         return self._casadi[key]
 
-    def casadi_batch(self, Z: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX] | None:
-        """Batched :meth:`to_casadi` and its Jacobian at the N columns of ``Z`` (d, N).
+    @property
+    def fast_batch(self) -> bool:
+        """Whether every output's model has a fast batched form
+        (:attr:`~bayesmpc.Regressor.fast_batch`): then pass :meth:`batch_terms` as a
+        :class:`~bayesmpc.HybridModel`'s ``mismatch_batch``."""
+        return all(m.fast_batch for m in self.models)
 
-        Returns the means (n_outputs, N), the Jacobians (n_outputs·d, N: column k is
-        the column-major (n_outputs × d) Jacobian at ``Z[:, k]``) and the latent
-        variances (n_outputs, N), or ``None`` unless every output's model has a
-        batched form (:meth:`Regressor.casadi_batch`). No data-support inflation.
+    def batch_terms(self, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Latent means, their Jacobian and latent variances at the N columns of ``Z``.
+
+        ``Z`` is (n_features, N) in original units; returns the means (n_outputs, N), the
+        Jacobians (n_outputs·n_features, N: column k is the column-major
+        (n_outputs × n_features) Jacobian at ``Z[:, k]``) and the latent variances
+        (n_outputs, N), from each output's
+        :meth:`~bayesmpc.Regressor.predict_with_gradient`. No data-support inflation.
+        This is the form :class:`~bayesmpc.HybridModel`'s ``mismatch_batch`` takes.
         """
-        parts = [m.casadi_batch(Z) for m in self.models]
-        if any(part is None for part in parts):
-            return None
-        means = ca.vertcat(*[part[0] for part in parts])
-        grads = [part[1] for part in parts]
-        jac = ca.vertcat(*[g[j, :] for j in range(Z.shape[0]) for g in grads])
-        return means, jac, ca.vertcat(*[part[2] for part in parts])
+        X = np.asarray(Z, dtype=float).T
+        parts = [m.predict_with_gradient(X) for m in self.models]
+        means = np.vstack([part[0] for part in parts])
+        jac = np.vstack([part[1][:, j] for j in range(X.shape[1]) for part in parts])
+        return means, jac, np.vstack([part[2] for part in parts])
 
     def save(self, directory: str | os.PathLike) -> None:
         """Write one artifact per output plus ``model.json`` (the manifest) into ``directory``.

@@ -272,12 +272,13 @@ class SparseGP(_GPBase):
             vfe_bound(Xs, ys, Z, self._lengthscales, sf2, sn2, jitter=self.jitter)  # type: ignore[arg-type]
         )
 
-    def _predict_std(self, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        Ks = se_ard(Xs, self._Z, self._lengthscales, self._sf2)
+    def _kernel_points(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._Z, self._alpha_u
+
+    def _variance_std(self, Ks: np.ndarray) -> np.ndarray:
         W1 = Ks @ self._Lu_inv.T
         W2 = Ks @ self._C.T
-        var = self._sf2 - np.einsum("ij,ij->i", W1, W1) + np.einsum("ij,ij->i", W2, W2)
-        return Ks @ self._alpha_u, var
+        return self._sf2 - np.einsum("ij,ij->i", W1, W1) + np.einsum("ij,ij->i", W2, W2)
 
     def _casadi_std(self, xs: ca.SX) -> tuple[ca.SX, ca.SX]:
         k = se_ard_sx(xs, self._Z, self._lengthscales, self._sf2)

@@ -212,7 +212,7 @@ def hybrid_model(
         B=np.eye(2),
         sigma_w=np.array(wwtp.noise_std) ** 2,
         feature_map=state_features(2, 1),
-        mismatch_batch=None if caution else bundle.casadi_batch,
+        mismatch_batch=bundle.batch_terms if bundle.fast_batch and not caution else None,
     )
 
 
