@@ -7,6 +7,8 @@ propagation without the batched form.
 
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -150,3 +152,52 @@ def test_mismatch_batch_must_be_callable(gp_bundle) -> None:
             feature_map=state_features(2, 1),
             mismatch_batch="batched",
         )
+
+
+def test_bundle_gradient_function_stacks_outputs_and_keeps_the_cautious_variance(bnn) -> None:
+    """Means, variances and the (n_outputs × n_features) Jacobian of the bundle; with
+    caution, the variance of the cautious mismatch (the mean is not inflated)."""
+    from bayesmpc.learning.support import DataSupport
+
+    bundle = IndependentOutputs([bnn, bnn], ("a", "b"))
+    X = np.random.default_rng(8).normal(size=(30, 2))
+    bundle.support = DataSupport.from_inputs(X, inflation=[0.5, 2.0])
+    x = ca.SX.sym("x", 2)
+    for caution in (False, True):
+        mean, var = bundle.to_casadi(caution=caution)(x)
+        want = ca.Function("w", [x], [mean, var, ca.jacobian(mean, x)])
+        got = bundle.to_casadi_with_gradient(caution=caution)
+        for xi in (np.array([0.3, -0.2]), np.array([4.0, 3.0])):
+            for g, w in zip(got(xi), want(xi), strict=True):
+                np.testing.assert_allclose(np.array(g), np.array(w), rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("multiplicity", [1, 3])
+def test_plan_terms_with_the_mismatch_gradient_equal_differentiated_ones(bnn, multiplicity) -> None:
+    bundle = IndependentOutputs([bnn, bnn], ("a", "b"))
+    K = np.array([[0.2, -0.1]])
+    props = []
+    for grad in (None, bundle.to_casadi_with_gradient()):
+        hm = dataclasses.replace(_hybrid(bundle, batch=False), mismatch_gradient=grad)
+        props.append(coarsened(hm.propagation(K=K), multiplicity))
+    assert props[1].mismatch_gradient is not None
+    N = 5
+    rng = np.random.default_rng(9)
+    X, U = _columns(N) / 30.0, rng.uniform(0.0, 2.0, size=(1, N))
+    P = rng.uniform(5000.0, 6000.0, size=(1, N))
+    reference, closed = (prop.plan_terms(N)(X, U, P) for prop in props)
+    for got, want in zip(closed, reference, strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "gradient",
+    [
+        "not a function",
+        ca.Function("g", [ca.SX.sym("z", 2)], [ca.SX.zeros(2), ca.SX.zeros(2)]),
+        ca.Function("g", [ca.SX.sym("z", 2)], [ca.SX.zeros(2), ca.SX.zeros(2), ca.SX.zeros(2)]),
+    ],
+)
+def test_mismatch_gradient_must_give_mean_var_and_jacobian(gp_bundle, gradient) -> None:
+    with pytest.raises(ValueError, match="mismatch_gradient must be a CasADi function"):
+        dataclasses.replace(_hybrid(gp_bundle, batch=False), mismatch_gradient=gradient)

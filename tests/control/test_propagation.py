@@ -273,8 +273,10 @@ def test_rollout_function_equals_the_matrix_recursion():
         Ak = A[:, k].reshape(2, 2, order="F")
         S = Ak @ S @ Ak.T + (hm.B * (var[:, k] + hm.sigma_w)) @ hm.B.T
         expected.append([S[0, 0], S[1, 0], S[1, 1]])
-    got = prop.rollout_from_terms(A, var, np.array([0.5, 0.1, 0.2]))
-    np.testing.assert_allclose(got, np.array(expected), rtol=1e-12)
+    for jit in (False, True):  # the MPC compiles it when its jit is on
+        got = prop.rollout_from_terms(A, var, np.array([0.5, 0.1, 0.2]), jit=jit)
+        np.testing.assert_allclose(got, np.array(expected), rtol=1e-12)
+    assert prop.rollout_function(N, jit=True) is not prop.rollout_function(N, jit=False)
 
 
 def test_known_model_propagates_noise_and_feedback_exactly():

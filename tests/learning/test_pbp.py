@@ -180,6 +180,27 @@ def test_two_hidden_layers_casadi_matches_predict():
     assert ca.jacobian(f(x)[0], x).shape == (1, 2)
 
 
+@pytest.mark.parametrize("hidden", [(8,), (8, 6)])
+def test_closed_form_gradient_equals_differentiating_the_moments(hidden):
+    """to_casadi_with_gradient (forward-propagated moment derivatives, over one and two
+    hidden layers) against CasADi's derivative of to_casadi, and the generic batch."""
+    X, y = toy_data(60)
+    model = PBPNetwork(hidden=hidden, n_epochs=3, seed=1).fit(X, y)
+    x = ca.SX.sym("x", 2)
+    mean, var = model.to_casadi(include_noise=True)(x)
+    ad = ca.Function("ad", [x], [mean, var, ca.jacobian(mean, x).T])
+    closed = model.to_casadi_with_gradient(include_noise=True)
+    assert closed.name_out() == ["mean", "var", "grad"]
+    Xt, _ = toy_data(12, seed=5)
+    Xt = np.vstack([Xt, 6.0 * Xt[:3]])  # some far outside the data
+    for xi in Xt:
+        for got, want in zip(closed(xi), ad(xi), strict=True):
+            np.testing.assert_allclose(np.array(got), np.array(want), rtol=1e-9, atol=1e-12)
+    m, g, v = model.predict_with_gradient(Xt)
+    np.testing.assert_allclose(g[0], np.array(ad(Xt[0])[2]).ravel(), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose((m, v), model.predict(Xt), rtol=1e-10, atol=1e-12)
+
+
 def test_same_seed_same_model_different_seed_differs():
     X, y = toy_data(80)
     Xt, _ = toy_data(20, seed=4)

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from bayesmpc.learning.relu_moments import SWITCH, relu_moments, relu_moments_sym
+from bayesmpc.learning.relu_moments import (
+    SWITCH,
+    relu_moment_derivatives_sym,
+    relu_moments,
+    relu_moments_sym,
+)
 
 T_GRID = [-40, -30, -20, -10, -5, -3.5, -3, -2.5, -2, -1, -0.5, 0, 0.5, 1, 2, 3, 5, 10, 20, 40]
 
@@ -170,3 +175,22 @@ def test_works_on_mx():
 def test_nonpositive_variance_rejected(v):
     with pytest.raises(ValueError, match="var"):
         relu_moments(np.array([0.0]), np.array([v]))
+
+
+def test_closed_form_derivatives_equal_differentiating_the_moments():
+    """Stein's-lemma derivatives against CasADi's derivative of the careful expression,
+    over |m/s| <= 38 and several scales (and finite at the extremes)."""
+    m, v = ca.SX.sym("m"), ca.SX.sym("v")
+    mean, var = relu_moments_sym(m, v)
+    ad = ca.Function("ad", [m, v], [ca.jacobian(ca.vertcat(mean, var), ca.vertcat(m, v))])
+    closed = ca.Function("cf", [m, v], [ca.vertcat(*relu_moment_derivatives_sym(m, v, mean))])
+    t = np.concatenate([np.linspace(-38, 38, 761), [0.0, SWITCH, -SWITCH]])
+    for s in (1e-3, 1.3, 30.0):
+        mv, vv = t * s, np.full_like(t, s * s)
+        J = np.array(ad.map(t.size)(mv, vv)).reshape(2, t.size, 2)  # (output, point, input)
+        got = np.array(closed.map(t.size)(mv, vv))  # rows: dE/dm, dE/dv, dV/dm, dV/dv
+        want = np.vstack([J[0, :, 0], J[0, :, 1], J[1, :, 0], J[1, :, 1]])
+        scale = np.max(np.abs(want), axis=1, keepdims=True)
+        np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-12 * float(np.max(scale)))
+    for mx in (-1e8, -40.0, 0.0, 40.0, 1e8):
+        assert np.all(np.isfinite(np.array(closed(mx, 1.0)))), mx

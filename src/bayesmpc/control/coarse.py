@@ -111,6 +111,22 @@ def scaled_mismatch(mismatch: ca.Function, m: int) -> ca.Function:
     )
 
 
+def scaled_gradient(gradient: ca.Function | None, m: int) -> ca.Function | None:
+    """``z -> (m μ_d, m² σ_d², m ∇μ_d)``: :func:`scaled_mismatch` of a mismatch with its
+    Jacobian (``mismatch_gradient``), or None."""
+    if gradient is None:
+        return None
+    z = ca.SX.sym("z", gradient.size1_in(0))
+    mean, var, jac = gradient(z)
+    return ca.Function(
+        f"{gradient.name()}_x{m}",
+        [z],
+        [m * mean, m**2 * var, m * jac],
+        ["z"],
+        ["mean", "var", "jac"],
+    )
+
+
 def scaled_batch(batch, m: int):
     """:func:`scaled_mismatch` of a batched mismatch (``mismatch_batch``), or None."""
     if batch is None:
@@ -143,6 +159,7 @@ def coarsened(model: M, m: int) -> M:
         mismatch=scaled_mismatch(model.mismatch, m),  # type: ignore[attr-defined]
         sigma_w=m * np.asarray(model.sigma_w, dtype=float),  # type: ignore[attr-defined]
         mismatch_batch=scaled_batch(model.mismatch_batch, m),  # type: ignore[attr-defined]
+        mismatch_gradient=scaled_gradient(model.mismatch_gradient, m),  # type: ignore[attr-defined]
     )
 
 

@@ -44,6 +44,10 @@ class HybridModel:
     NumPy arrays (:data:`~bayesmpc.control.propagation.MismatchBatch`): the MPC then
     evaluates the learned terms along its plan with it (much faster for an exact GP of
     hundreds of points, whose CasADi expression spells out every scalar product).
+    ``mismatch_gradient`` (optional, e.g. :meth:`IndependentOutputs.to_casadi_with_gradient`)
+    is ``z -> (mean, var, jac (nd × nz))``: the mismatch with the Jacobian of its mean,
+    which the plan terms then take instead of differentiating ``mismatch`` (for the BNN
+    about 3x cheaper).
 
     Example
     -------
@@ -67,6 +71,7 @@ class HybridModel:
     sigma_w: np.ndarray
     feature_map: ca.Function
     mismatch_batch: MismatchBatch | None = None
+    mismatch_gradient: ca.Function | None = None
 
     def __post_init__(self) -> None:
         nx, nu = self.nominal.size1_in(0), self.nominal.size1_in(1)
@@ -88,6 +93,20 @@ class HybridModel:
                 "mismatch_batch must be a callable Z (ndarray) -> (mean, jac, var) or None, got "
                 f"{type(self.mismatch_batch).__name__}"
             )
+        grad = self.mismatch_gradient
+        if grad is not None:
+            nz = self.mismatch.size1_in(0)
+            shapes = (
+                [grad.size_out(i) for i in range(grad.n_out())]
+                if isinstance(grad, ca.Function) and grad.n_in() == 1
+                else None
+            )
+            if shapes != [(nd, 1), (nd, 1), (nd, nz)]:
+                raise ValueError(
+                    "mismatch_gradient must be a CasADi function z -> (mean, var, jac) with "
+                    f"shapes ({nd}, 1), ({nd}, 1), ({nd}, {nz}), got "
+                    f"{shapes if shapes is not None else type(grad).__name__}"
+                )
 
     @classmethod
     def known(cls, nominal: ca.Function, B: np.ndarray, sigma_w: np.ndarray) -> HybridModel:
@@ -170,4 +189,5 @@ class HybridModel:
             feature_map=self.feature_map,
             K=K,
             mismatch_batch=self.mismatch_batch,
+            mismatch_gradient=self.mismatch_gradient,
         )

@@ -99,7 +99,9 @@ class CovariancePropagation:
     ``sigma_w`` is the process-noise covariance diagonal in the mismatch space
     (units squared); ``K`` an optional linear feedback gain (nu × nx, input units per
     state unit), zero by default. Covariances are stored as ``vech`` (the lower
-    triangle, column by column) in the states' units squared.
+    triangle, column by column) in the states' units squared. ``mismatch_batch`` and
+    ``mismatch_gradient`` are faster forms of the learned terms along a plan (see
+    :class:`~bayesmpc.HybridModel` and :meth:`plan_terms`).
 
     Example
     -------
@@ -126,6 +128,7 @@ class CovariancePropagation:
     K: np.ndarray | None = None
     variance_floor: float = 1e-9
     mismatch_batch: MismatchBatch | None = None
+    mismatch_gradient: ca.Function | None = None
 
     @property
     def nx(self) -> int:
@@ -188,7 +191,8 @@ class CovariancePropagation:
         With :attr:`mismatch_batch` the learned terms are its NumPy evaluation at all
         stages at once (matrix products), between two compiled calls (the features;
         the nominal Jacobians); otherwise one SX stage with the learned model inlined is
-        mapped, so that a compiled version loops over the stages in C.
+        mapped, so that a compiled version loops over the stages in C, with the Jacobian
+        from :attr:`mismatch_gradient` if given, else by differentiating the mismatch.
         """
         key = f"_plan_terms_{horizon}_{jit}"
         cached = self.__dict__.get(key)
@@ -215,10 +219,13 @@ class CovariancePropagation:
                 BufferedFunction(maybe_jit(jacobians, jit)),
             )
         else:
-            zs = ca.SX.sym("z", nz)
-            mean_s, var_s = self.mismatch(zs)
-            learned = ca.Function("learned_terms", [zs], [mean_s, ca.jacobian(mean_s, zs), var_s])
-            mean_d, jac_d, var_d = learned(z)
+            if self.mismatch_gradient is not None:
+                mean_d, var_d, jac_d = self.mismatch_gradient(z)
+            else:
+                zs = ca.SX.sym("z", nz)
+                mean_s, var_s = self.mismatch(zs)
+                jac_s = ca.jacobian(mean_s, zs)
+                mean_d, jac_d, var_d = ca.Function("learned", [zs], [mean_s, jac_s, var_s])(z)
             stage = ca.Function(
                 "plan_stage",
                 [x, u, p],

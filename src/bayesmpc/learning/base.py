@@ -139,6 +139,36 @@ class Regressor(abc.ABC):
             )
         return self._casadi_cache[include_noise]
 
+    def to_casadi_with_gradient(self, include_noise: bool = False) -> ca.Function:
+        """CasADi function ``x (d,1) -> (mean, var, grad (d,1))``: :meth:`to_casadi`
+        and the gradient of its mean.
+
+        The BNN derives the gradient in closed form alongside its moments, much cheaper
+        than CasADi's differentiation of the moments' expression; other models
+        differentiate :meth:`to_casadi`.
+        """
+        self._require_fitted()
+        key = f"gradient_{bool(include_noise)}"
+        if key not in self._casadi_cache:
+            x = ca.SX.sym("x", self.n_features)
+            mean, var, grad = self._casadi_expr_with_gradient(x)
+            if include_noise:
+                var = var + self.noise_variance
+            self._casadi_cache[key] = ca.Function(
+                f"{self.kind.replace('-', '_')}_predict_gradient",
+                [x],
+                [mean, var, grad],
+                ["x"],
+                ["mean", "var", "grad"],
+            )
+        return self._casadi_cache[key]
+
+    def _casadi_expr_with_gradient(self, x: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        """Symbolic mean, latent variance and mean gradient (d, 1); by default CasADi's
+        derivative of :meth:`_casadi_expr`."""
+        mean, var = self._casadi_expr(x)
+        return mean, var, ca.jacobian(mean, x).T
+
     def predict_with_gradient(self, X: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Latent mean (n,), its gradient (n, d) and latent variance (n,) at inputs ``X``
         (n, d), original units (gradient: output units per input unit).
@@ -165,14 +195,8 @@ class Regressor(abc.ABC):
         return self._predict_with_gradient(X)
 
     def _predict_with_gradient(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Generic :meth:`predict_with_gradient`: the CasADi expression, mapped over rows."""
-        fn = self._casadi_cache.get("gradient")
-        if fn is None:
-            x = ca.SX.sym("x", self.n_features)
-            mean, var = self._casadi_expr(x)
-            fn = ca.Function("predict_gradient", [x], [mean, ca.jacobian(mean, x).T, var])
-            self._casadi_cache["gradient"] = fn
-        mean, grad, var = fn.map(X.shape[0])(X.T)
+        """Generic :meth:`predict_with_gradient`: :meth:`to_casadi_with_gradient`, mapped."""
+        mean, var, grad = self.to_casadi_with_gradient().map(X.shape[0])(X.T)
         return np.array(mean).ravel(), np.array(grad).T, np.array(var).ravel()
 
     def summary(self) -> dict[str, Any]:

@@ -81,7 +81,7 @@ class IndependentOutputs:
         ):
             raise ValueError("support must have the models' inputs and outputs")
         self.support = support
-        self._casadi: dict[tuple[bool, bool], ca.Function] = {}
+        self._casadi: dict[tuple[Any, ...], ca.Function] = {}
 
     @property
     def n_features(self) -> int:
@@ -134,6 +134,30 @@ class IndependentOutputs:
                 [ca.vertcat(*[o[0] for o in outs]), ca.vertcat(*[o[1] for o in outs])],
                 ["x"],
                 ["mean", "var"],
+            )
+        return self._casadi[key]
+
+    def to_casadi_with_gradient(
+        self, include_noise: bool = False, caution: bool = False
+    ) -> ca.Function:
+        """CasADi function ``x -> (mean, var, jac)``: :meth:`to_casadi` (same options)
+        and the Jacobian (n_outputs × n_features) of its mean, from each output's
+        :meth:`~bayesmpc.Regressor.to_casadi_with_gradient` (the data-support inflation
+        changes the variance only). This is :class:`~bayesmpc.HybridModel`'s
+        ``mismatch_gradient``."""
+        key = ("gradient", bool(include_noise), bool(caution))
+        if key not in self._casadi:
+            x = ca.SX.sym("x", self.n_features)
+            outs = [m.to_casadi_with_gradient(include_noise)(x) for m in self.models]
+            var = ca.vertcat(*[o[1] for o in outs])
+            if caution:
+                var = self.to_casadi(include_noise, caution=True)(x)[1]
+            self._casadi[key] = ca.Function(
+                "mismatch_gradient",
+                [x],
+                [ca.vertcat(*[o[0] for o in outs]), var, ca.horzcat(*[o[2] for o in outs]).T],
+                ["x"],
+                ["mean", "var", "jac"],
             )
         return self._casadi[key]
 

@@ -126,3 +126,25 @@ def relu_moments_sym(mean: ca.SX | ca.MX, var: ca.SX | ca.MX) -> tuple[ca.SX, ca
     A = ca.if_else(small, A_lo, A_hi)
     B = ca.if_else(small, B_lo, B_hi)
     return _combine(mean, s, var, t, pos, phi, A, B, ca.if_else)
+
+
+def relu_moment_derivatives_sym(
+    mean: ca.SX, var: ca.SX, relu_mean: ca.SX
+) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """``(dE/dm, dE/dv, dV/dm, dV/dv)`` of :func:`relu_moments_sym` (``E``, ``V``: the
+    mean and variance of ``max(0, a)``, ``a ~ N(m, v)``), given ``relu_mean`` = E.
+
+    With ``t = m / s`` Stein's lemma gives ``dE/dm = Φ(t)``, ``dE/dv = φ(t) / (2 s)``,
+    ``d E[max(0, a)²]/dm = 2 E`` and ``d E[max(0, a)²]/dv = Φ(t)``, hence
+    ``dV/dm = 2 E (1 − Φ(t))`` and ``dV/dv = Φ(t) − E φ(t) / s``: exact, and far
+    cheaper than differentiating the moments' careful expression (its continued
+    fraction). ``Φ`` from ``erf`` is accurate in absolute terms, which is what a
+    derivative needs.
+    """
+    s = ca.sqrt(var)
+    t = mean / s
+    half = 0.5 * ca.erf(t / _SQRT2)
+    cdf, tail = 0.5 + half, 0.5 - half
+    t_phi = ca.fmin(ca.fabs(t), _U_MAX)
+    phi = ca.exp(-0.5 * t_phi * t_phi) / _SQRT_2PI
+    return cdf, phi / (2.0 * s), 2.0 * relu_mean * tail, cdf - relu_mean * phi / s

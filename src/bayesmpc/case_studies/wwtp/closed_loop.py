@@ -213,6 +213,7 @@ def hybrid_model(
         sigma_w=np.array(wwtp.noise_std) ** 2,
         feature_map=state_features(2, 1),
         mismatch_batch=bundle.batch_terms if bundle.fast_batch and not caution else None,
+        mismatch_gradient=bundle.to_casadi_with_gradient(include_noise=False, caution=caution),
     )
 
 
