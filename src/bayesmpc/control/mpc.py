@@ -575,30 +575,31 @@ class MPC:
             ubg[lay.g_soft_hi] = hi / scale
         return lbg, ubg
 
-    def _shift_by(self, v: np.ndarray, blocks: tuple[np.ndarray, ...]) -> np.ndarray:
-        """The per-stage index blocks of ``v`` moved one sampling interval forward.
+    def _shift_plan(self, blocks: tuple[np.ndarray, ...], n: int) -> tuple[np.ndarray, ...]:
+        """``(i0, i1, w)`` with the shifted vector ``(1 − w) v[i0] + w v[i1]`` (length n).
 
         Node blocks (N+1 rows: states, slacks, covariances and their multipliers) are
         interpolated linearly in time at the nodes' new times, stage blocks (N rows:
         inputs, dynamics multipliers) held from the stage the new one starts in; past the
-        horizon's end the last value is held. On a uniform grid this is the plain shift
-        by one stage; with coarse stages it keeps each value at its time instead of
-        moving a coarse stage's value one whole coarse stage earlier.
+        horizon's end the last value is held; entries outside the blocks stay. On a
+        uniform grid this is the plain shift by one stage; with coarse stages it keeps
+        each value at its time instead of moving a coarse stage's value one whole coarse
+        stage earlier.
         """
-        v = v.copy()
         (j_node, w_node), j_stage = self._shift_map
         N = self.ocp.horizon
+        i0, i1, w = np.arange(n), np.arange(n), np.zeros(n)
         for idx in blocks:
             if not idx.size or len(idx) < 2:
                 continue
-            old = v[idx.ravel()].reshape(idx.shape)
+            rows = idx.reshape(len(idx), -1)
             if len(idx) == N + 1:
-                w = w_node[:, None] if idx.ndim > 1 else w_node
-                new = (1.0 - w) * old[j_node] + w * old[j_node + 1]
+                i0[rows] = rows[j_node]
+                i1[rows] = rows[j_node + 1]
+                w[rows] = w_node[:, None]
             else:
-                new = old[j_stage]
-            v[idx.ravel()] = new.ravel()
-        return v
+                i0[rows] = i1[rows] = rows[j_stage]
+        return i0, i1, w
 
     @cached_property
     def _shift_map(self) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
@@ -617,15 +618,28 @@ class MPC:
         j_stage = np.where(steps[j_stage] != steps, np.arange(N), j_stage)
         return (j, w), j_stage
 
+    @cached_property
+    def _shift_w(self) -> tuple[np.ndarray, ...]:
+        lay = self.layout
+        return self._shift_plan((lay.x, lay.u, lay.s, lay.sigma), lay.n_w)
+
+    @cached_property
+    def _shift_lam_g(self) -> tuple[np.ndarray, ...]:
+        lay = self.layout
+        return self._shift_plan((lay.g_dyn, lay.g_soft_lo, lay.g_soft_hi), lay.n_g)
+
+    @staticmethod
+    def _shifted(v: np.ndarray, plan: tuple[np.ndarray, ...]) -> np.ndarray:
+        i0, i1, w = plan
+        return (1.0 - w) * v[i0] + w * v[i1]
+
     def _shift(self, w: np.ndarray) -> np.ndarray:
         """Shift a primal (or bound-multiplier) vector one sampling interval forward."""
-        lay = self.layout
-        return self._shift_by(w, (lay.x, lay.u, lay.s, lay.sigma))
+        return self._shifted(w, self._shift_w)
 
     def _shift_g(self, lam_g: np.ndarray) -> np.ndarray:
         """Shift the constraint multipliers one sampling interval forward."""
-        lay = self.layout
-        return self._shift_by(lam_g, (lay.g_dyn, lay.g_soft_lo, lay.g_soft_hi))
+        return self._shifted(lam_g, self._shift_lam_g)
 
     def _initial_guess(self, stage_p: np.ndarray) -> np.ndarray:
         """The shifted last plan; without one, the model's rollout with ``u_prev`` held.
