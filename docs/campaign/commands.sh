@@ -81,12 +81,11 @@ python benchmarks/export_campaign.py --run "$REFINED" --name refined/ablation --
 bayesmpc campaign --run "$REFINED" --runs 200 --seed 2 --quiet --no-calibration --name refined/evaluation \
   --controllers smpc-gp,smpc-bnn,hybrid-gp --config docs/campaign/refine/coarse-8d.toml
 python benchmarks/export_campaign.py --run "$REFINED" --name refined/evaluation --out docs/campaign/data/refined-evaluation
-# the refined design's reference loop (alone on the machine) and its 200 evaluation runs
-# on one worker, for step times without a second process beside them
+# the refined design's reference loop (alone on the machine)
 bayesmpc closed-loop --run "$REFINED" --no-calibration --controllers smpc-gp,smpc-bnn,hybrid-gp,nominal \
   --config docs/campaign/refine/coarse-8d.toml
 cp "$REFINED/closed_loop.json" docs/campaign/data/refined-reference-closed-loop.json
-bayesmpc campaign --run "$REFINED" --runs 200 --seed 2 --workers 1 --quiet --no-calibration \
-  --name refined/evaluation-1worker --controllers smpc-gp,smpc-bnn --config docs/campaign/refine/coarse-8d.toml
-python benchmarks/export_campaign.py --run "$REFINED" --name refined/evaluation-1worker \
-  --out docs/campaign/data/refined-evaluation-1worker
+# what the refined design's step time is made of (see docs/chance-constraints.md)
+python benchmarks/bench_plan_terms.py --run "$REFINED" --config docs/campaign/refine/coarse-8d.toml \
+  --out benchmarks/results/plan_terms_refined.json
+python benchmarks/warm_start_check.py --run "$REFINED"

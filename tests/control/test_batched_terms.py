@@ -61,7 +61,6 @@ def bnn() -> PBPNetwork:
 def test_gp_gradients_equal_their_sx_expression_and_jacobian(gp_bundle, sparse_gp) -> None:
     Zn = _columns(9)
     for model in (*gp_bundle.models, sparse_gp):
-        assert model.fast_batch
         mean, grad, var = model.predict_with_gradient(Zn.T)
         m_sx, g_sx, v_sx = _sx_terms(model, Zn)
         np.testing.assert_allclose(mean, m_sx[0], rtol=1e-10, atol=1e-10)
@@ -97,13 +96,26 @@ def test_predict_with_gradient_checks_its_input(bnn) -> None:
 
 def test_bundle_batch_stacks_outputs_and_column_major_jacobians(gp_bundle) -> None:
     Zn = _columns(5)
-    assert gp_bundle.fast_batch
     got = gp_bundle.batch_terms(Zn)
     for g, w in zip(got, _sx_terms(gp_bundle, Zn), strict=True):
         np.testing.assert_allclose(g, w, rtol=1e-8, atol=1e-10)
 
 
-def test_a_bundle_is_fast_only_if_every_output_is(gp_bundle, bnn) -> None:
+def test_gps_take_the_numpy_form_from_batch_min_points_on(gp_bundle, sparse_gp, monkeypatch):
+    import bayesmpc.learning.gp as gp_module
+
+    for limit, fast in ((40, True), (41, False)):  # gp_bundle: 40 points per output
+        monkeypatch.setattr(gp_module, "BATCH_MIN_POINTS", limit)
+        assert gp_bundle.fast_batch is fast
+    monkeypatch.setattr(gp_module, "BATCH_MIN_POINTS", 8)  # its inducing inputs
+    assert sparse_gp.fast_batch
+
+
+def test_a_bundle_is_fast_only_if_every_output_is(gp_bundle, bnn, monkeypatch) -> None:
+    import bayesmpc.learning.gp as gp_module
+
+    monkeypatch.setattr(gp_module, "BATCH_MIN_POINTS", 1)
+    assert gp_bundle.fast_batch
     assert not IndependentOutputs([gp_bundle.models[0], bnn], ("a", "b")).fast_batch
 
 

@@ -242,9 +242,11 @@ class Regressor(abc.ABC):
     # -- to implement -----------------------------------------------------------------
     min_points: ClassVar[int] = 2
 
-    fast_batch: ClassVar[bool] = False
-    """Whether :meth:`predict_with_gradient` is a few matrix products (the GPs), faster
-    along an MPC plan than the compiled per-stage CasADi expression."""
+    @property
+    def fast_batch(self) -> bool:
+        """Whether :meth:`predict_with_gradient` (matrix products for the GPs) is faster
+        along an MPC plan than the compiled per-stage CasADi expression."""
+        return False
 
     @abc.abstractmethod
     def _fit(self, X: np.ndarray, y: np.ndarray) -> None:

@@ -155,6 +155,13 @@ def minimize_restarts(
     return best_x, best_f
 
 
+BATCH_MIN_POINTS = 100
+"""Kernel points (training subset or inducing inputs) from which on the GP's learned terms
+along an MPC plan are evaluated with NumPy (BLAS) instead of the compiled per-stage SX
+expression, whose cost grows as n² with scalar loops (``benchmarks/bench_plan_terms.py
+--gp-sizes``, ``benchmarks/results/plan_terms.json``)."""
+
+
 class _GPBase(Regressor):
     """Shared settings, standardization, attributes and persistence of the GP classes."""
 
@@ -346,7 +353,11 @@ class _GPBase(Regressor):
         return self._fit_seconds
 
     # -- prediction in original units ----------------------------------------------------
-    fast_batch: ClassVar[bool] = True
+    @property
+    def fast_batch(self) -> bool:
+        """Whether the NumPy :meth:`predict_with_gradient` is the faster form along a plan:
+        from :data:`BATCH_MIN_POINTS` kernel points on."""
+        return self._kernel_points()[0].shape[0] >= BATCH_MIN_POINTS
 
     def _kernel_points(self) -> tuple[np.ndarray, np.ndarray]:
         """The points the prediction's kernel vector is taken against (standardized, (n,
