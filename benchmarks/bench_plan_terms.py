@@ -110,6 +110,9 @@ def time_forms(name, label, models, cfg, rounds, calls, rng) -> list[dict]:
                 samples.append(time.perf_counter() - tic)
             times[form].append(float(np.median(samples)) * 1e3)
     base = float(np.median(times["sx-ad"]))
+    used = used_form(controller)
+    if used not in fns:  # a default gradient (the GPs') is the differentiated one
+        used = "sx-ad"
     n_points = [int(getattr(m, "n_train", 0)) for m in bundle.models]
     rows = []
     for form, t in times.items():
@@ -118,7 +121,7 @@ def time_forms(name, label, models, cfg, rounds, calls, rng) -> list[dict]:
             "model": label,
             "n_points": n_points,
             "form": form,
-            "used": form == used_form(controller),
+            "used": form == used,
             "horizon": N,
             "stage_steps": controller.ocp.steps.tolist(),
             "median_ms": float(np.median(t)),
