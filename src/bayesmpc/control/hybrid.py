@@ -41,7 +41,7 @@ class HybridModel:
     the mismatch space, units squared). ``B`` (nx × nd) maps the mismatch to the states.
     ``mismatch_batch`` (optional, e.g. :meth:`IndependentOutputs.batch_terms`) gives
     the same mean, its Jacobian and the variance at many feature columns at once, on
-    NumPy arrays (:data:`~bayesmpc.control.propagation.MismatchBatch`): the MPC then
+    NumPy arrays (``bayesmpc.control.propagation.MismatchBatch``): the MPC then
     evaluates the learned terms along its plan with it (much faster for an exact GP of
     hundreds of points, whose CasADi expression spells out every scalar product).
     ``mismatch_gradient`` (optional, e.g. :meth:`IndependentOutputs.to_casadi_with_gradient`)

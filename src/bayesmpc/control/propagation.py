@@ -188,11 +188,11 @@ class CovariancePropagation:
         parameter Jacobian ``E = ∂f/∂p``, column-major. ``P`` may also be one column,
         the same parameters at every stage.
 
-        With :attr:`mismatch_batch` the learned terms are its NumPy evaluation at all
+        With ``mismatch_batch`` the learned terms are its NumPy evaluation at all
         stages at once (matrix products), between two compiled calls (the features;
         the nominal Jacobians); otherwise one SX stage with the learned model inlined is
         mapped, so that a compiled version loops over the stages in C, with the Jacobian
-        from :attr:`mismatch_gradient` if given, else by differentiating the mismatch.
+        from ``mismatch_gradient`` if given, else by differentiating the mismatch.
         """
         key = f"_plan_terms_{horizon}_{jit}"
         cached = self.__dict__.get(key)

@@ -356,7 +356,7 @@ class _GPBase(Regressor):
     @property
     def fast_batch(self) -> bool:
         """Whether the NumPy :meth:`predict_with_gradient` is the faster form along a plan:
-        from :data:`BATCH_MIN_POINTS` kernel points on."""
+        from ``bayesmpc.learning.gp.BATCH_MIN_POINTS`` kernel points on."""
         return self._kernel_points()[0].shape[0] >= BATCH_MIN_POINTS
 
     def _kernel_points(self) -> tuple[np.ndarray, np.ndarray]:
