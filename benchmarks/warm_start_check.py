@@ -4,7 +4,7 @@ shift by one stage.
 For each stochastic MPC of ``--run`` on the design of ``--config`` (the refined 8-day
 design, 32 + 8 × 4 stages, by default) and each closed loop ``--runs`` of ``--seed``,
 runs the loop twice, in one process and back to back: with bayesmpc's warm start
-(``MPC._shift_plan``: nodes interpolated at their new times, inputs held from the
+(``bayesmpc.control.warm_start``: nodes interpolated at their new times, inputs held from the
 stage the new one starts in, the last fine stage kept) and with the plain shift by one
 stage that it replaced (every value from the next stage, the last held). Records the
 RTI iterations per step (histogram and mean), the median step time, band violations and
@@ -25,20 +25,11 @@ import numpy as np
 from bayesmpc import MPC
 from bayesmpc.case_studies.wwtp.closed_loop import build_controller, load_models, run_episode
 from bayesmpc.case_studies.wwtp.config import load_config
+from bayesmpc.control.warm_start import plain_shift_of
 from bayesmpc.io import write_json
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "docs/campaign/refine/coarse-8d.toml"
-
-
-def plain_shift_plan(mpc: MPC, blocks: tuple[np.ndarray, ...], n: int) -> tuple[np.ndarray, ...]:
-    """The shift it replaced: every per-stage block one stage forward, the last held."""
-    i0 = np.arange(n)
-    for idx in blocks:
-        if idx.size and len(idx) > 1:
-            rows = idx.reshape(len(idx), -1)
-            i0[rows[:-1]] = rows[1:]
-    return i0, i0.copy(), np.zeros(n)
 
 
 def loop(controller: MPC, name: str, cfg, seed: int, run: int) -> dict:
@@ -72,14 +63,11 @@ def main() -> None:
     for name in args.controllers.split(","):
         controller = build_controller(name, models, cfg.wwtp, cfg.mpc, cfg.closed_loop)
         plain = build_controller(name, models, cfg.wwtp, cfg.mpc, cfg.closed_loop)
-        plain.__dict__["_shift_w"] = plain_shift_plan(
-            plain, (plain.layout.x, plain.layout.u, plain.layout.s, plain.layout.sigma),
-            plain.layout.n_w,
-        )  # fmt: skip
-        plain.__dict__["_shift_lam_g"] = plain_shift_plan(
-            plain, (plain.layout.g_dyn, plain.layout.g_soft_lo, plain.layout.g_soft_hi),
-            plain.layout.n_g,
-        )  # fmt: skip
+        lay = plain.layout
+        plain.__dict__["_shift_w"] = plain_shift_of((lay.x, lay.u, lay.s, lay.sigma), lay.n_w)
+        plain.__dict__["_shift_lam_g"] = plain_shift_of(
+            (lay.g_dyn, lay.g_soft_lo, lay.g_soft_hi), lay.n_g
+        )
         for run in runs:
             for shift, mpc in (("in time", controller), ("plain", plain)):
                 row = {"controller": name, "shift": shift, **loop(mpc, name, cfg, args.seed, run)}

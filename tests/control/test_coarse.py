@@ -217,3 +217,24 @@ def test_the_warm_start_moves_one_interval_in_time() -> None:
     # stage 0 starts at 1 (in stage 1), stage 1 ends the fine part (kept), 2 starts at 3
     # (in stage 2), 3 at 6 (in stage 3)
     assert shifted[lay.u.ravel()].tolist() == [11.0, 11.0, 12.0, 13.0]
+
+
+def test_on_a_uniform_grid_the_shift_is_the_plain_one() -> None:
+    """shift_of and the plain shift it replaced agree on a uniform grid, not on a coarse one."""
+    from bayesmpc.control.warm_start import plain_shift_of, shift_of
+
+    blocks = (np.arange(12).reshape(6, 2), 12 + np.arange(5), 17 + np.arange(6))
+    for steps, same in (((1,) * 5, True), ((1, 1, 4, 4, 4), False)):
+        new, old = shift_of(np.array(steps), blocks, 24), plain_shift_of(blocks, 24)
+        v = np.random.default_rng(1).normal(size=24)
+        assert np.array_equal(new(v), old(v)) is same
+        assert new(v)[23] == v[23]  # outside every block: kept
+
+
+def test_the_warm_start_module_examples_run() -> None:
+    import doctest
+
+    from bayesmpc.control import warm_start
+
+    result = doctest.testmod(warm_start)
+    assert result.attempted > 0 and result.failed == 0

@@ -20,6 +20,7 @@ from bayesmpc.control.coarse import StagewiseTerms, segments
 from bayesmpc.control.ocp import TrackingOCP, transcribe
 from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
+from bayesmpc.control.warm_start import Shift, shift_of
 from bayesmpc.disturbances.base import DisturbanceModel
 from bayesmpc.validation import as_finite_array, check_int, check_positive
 
@@ -575,71 +576,26 @@ class MPC:
             ubg[lay.g_soft_hi] = hi / scale
         return lbg, ubg
 
-    def _shift_plan(self, blocks: tuple[np.ndarray, ...], n: int) -> tuple[np.ndarray, ...]:
-        """``(i0, i1, w)`` with the shifted vector ``(1 − w) v[i0] + w v[i1]`` (length n).
-
-        Node blocks (N+1 rows: states, slacks, covariances and their multipliers) are
-        interpolated linearly in time at the nodes' new times, stage blocks (N rows:
-        inputs, dynamics multipliers) held from the stage the new one starts in; past the
-        horizon's end the last value is held; entries outside the blocks stay. On a
-        uniform grid this is the plain shift by one stage; with coarse stages it keeps
-        each value at its time instead of moving a coarse stage's value one whole coarse
-        stage earlier.
-        """
-        (j_node, w_node), j_stage = self._shift_map
-        N = self.ocp.horizon
-        i0, i1, w = np.arange(n), np.arange(n), np.zeros(n)
-        for idx in blocks:
-            if not idx.size or len(idx) < 2:
-                continue
-            rows = idx.reshape(len(idx), -1)
-            if len(idx) == N + 1:
-                i0[rows] = rows[j_node]
-                i1[rows] = rows[j_node + 1]
-                w[rows] = w_node[:, None]
-            else:
-                i0[rows] = i1[rows] = rows[j_stage]
-        return i0, i1, w
-
     @cached_property
-    def _shift_map(self) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray]:
-        """Where each node and stage is one interval later: ``((j, w), j_stage)`` with
-        node k's new value ``(1 − w_k) old[j_k] + w_k old[j_k + 1]`` and stage k's
-        ``old[j_stage_k]``."""
-        t = np.asarray(self.ocp.node_offsets, dtype=float)  # in sampling intervals
-        N = self.ocp.horizon
-        target = np.minimum(t + 1.0, t[-1])
-        j = np.clip(np.searchsorted(t, target, side="right") - 1, 0, N - 1)
-        w = (target - t[j]) / (t[j + 1] - t[j])
-        j_stage = np.clip(np.searchsorted(t[:-1], target[:-1], side="right") - 1, 0, N - 1)
-        # where the grid changes resolution the plan's input is shaped by the grid, not by
-        # time (the last fine stage's input differs from the coarse one after it): keep it
-        steps = np.asarray(self.ocp.steps)
-        j_stage = np.where(steps[j_stage] != steps, np.arange(N), j_stage)
-        return (j, w), j_stage
-
-    @cached_property
-    def _shift_w(self) -> tuple[np.ndarray, ...]:
+    def _shift_w(self) -> Shift:
+        """The warm start's shift of primal vectors (and bound multipliers)."""
         lay = self.layout
-        return self._shift_plan((lay.x, lay.u, lay.s, lay.sigma), lay.n_w)
+        return shift_of(self.ocp.steps, (lay.x, lay.u, lay.s, lay.sigma), lay.n_w)
 
     @cached_property
-    def _shift_lam_g(self) -> tuple[np.ndarray, ...]:
+    def _shift_lam_g(self) -> Shift:
+        """The warm start's shift of constraint multipliers."""
         lay = self.layout
-        return self._shift_plan((lay.g_dyn, lay.g_soft_lo, lay.g_soft_hi), lay.n_g)
-
-    @staticmethod
-    def _shifted(v: np.ndarray, plan: tuple[np.ndarray, ...]) -> np.ndarray:
-        i0, i1, w = plan
-        return (1.0 - w) * v[i0] + w * v[i1]
+        return shift_of(self.ocp.steps, (lay.g_dyn, lay.g_soft_lo, lay.g_soft_hi), lay.n_g)
 
     def _shift(self, w: np.ndarray) -> np.ndarray:
-        """Shift a primal (or bound-multiplier) vector one sampling interval forward."""
-        return self._shifted(w, self._shift_w)
+        """Move a primal (or bound-multiplier) vector one sampling interval forward
+        (:mod:`bayesmpc.control.warm_start`)."""
+        return self._shift_w(w)
 
     def _shift_g(self, lam_g: np.ndarray) -> np.ndarray:
-        """Shift the constraint multipliers one sampling interval forward."""
-        return self._shifted(lam_g, self._shift_lam_g)
+        """Move the constraint multipliers one sampling interval forward."""
+        return self._shift_lam_g(lam_g)
 
     def _initial_guess(self, stage_p: np.ndarray) -> np.ndarray:
         """The shifted last plan; without one, the model's rollout with ``u_prev`` held.
