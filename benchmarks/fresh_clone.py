@@ -6,8 +6,9 @@ its own fresh venv: (1) ``pip install -e . && bayesmpc reproduce --out runs/defa
 empty cache folder (``XDG_CACHE_HOME``), as on a new machine. Records the
 wall times, exit codes, the per-stage seconds of ``results.json`` and pytest's summary
 line in ``benchmarks/results/fresh_clone.json``, with the computation-time study's
-medians and crossovers from the main job's ``results.json`` and the machine's load
-average before and after. Takes about 5 min on 2 cores. Run:
+medians and crossovers from the main job's ``results.json``, the reference closed loops'
+band violations and median steps (``closed_loop.json``) and the machine's load average
+before and after. Takes about 5 min on 2 cores. Run:
 
     python benchmarks/fresh_clone.py
 """
@@ -80,6 +81,12 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 if "timing" in data:
                     entry["timing"] = data["timing"]
+            loops = clone / "runs" / "default" / "closed_loop.json"
+            if loops.is_file():  # the reference closed loops: band violations, step times
+                entry["closed_loop"] = {
+                    name: {k: s.get(k) for k in ("violations", "median_step_ms", "failures")}
+                    for name, s in json.loads(loops.read_text()).items()
+                }
             out[key] = entry
             print(f"{key}: exit {entry['exit_code']}, install {t_i:.0f} s, run {t_r:.0f} s")
     out["machine"] = platform.platform()
