@@ -213,3 +213,12 @@ def test_plan_terms_with_the_mismatch_gradient_equal_differentiated_ones(bnn, mu
 def test_mismatch_gradient_must_give_mean_var_and_jacobian(gp_bundle, gradient) -> None:
     with pytest.raises(ValueError, match="mismatch_gradient must be a CasADi function"):
         dataclasses.replace(_hybrid(gp_bundle, batch=False), mismatch_gradient=gradient)
+
+
+def test_batch_terms_check_the_shape_but_pass_non_finite_plans_through(gp_bundle) -> None:
+    with pytest.raises(ValueError, match=r"Z must have shape \(2, N\)"):
+        gp_bundle.batch_terms(np.zeros((3, 4)))
+    Z = _columns(3)
+    Z[0, 1] = np.nan
+    mean, _, _ = gp_bundle.batch_terms(Z)
+    assert np.isnan(mean[:, 1]).all() and np.isfinite(mean[:, [0, 2]]).all()

@@ -176,10 +176,16 @@ class IndependentOutputs:
         (n_outputs × n_features) Jacobian at ``Z[:, k]``) and the latent variances
         (n_outputs, N), from each output's
         :meth:`~bayesmpc.Regressor.predict_with_gradient`. No data-support inflation.
+        ``ValueError`` if ``Z`` is not (n_features, N).
         This is the form :class:`~bayesmpc.HybridModel`'s ``mismatch_batch`` takes.
         """
-        X = np.asarray(Z, dtype=float).T
-        parts = [m.predict_with_gradient(X) for m in self.models]
+        Z = np.asarray(Z, dtype=float)
+        if Z.ndim != 2 or Z.shape[0] != self.n_features:
+            raise ValueError(f"Z must have shape ({self.n_features}, N), got {Z.shape}")
+        # not checked for finiteness: like the SX terms, a non-finite plan gives non-finite
+        # terms, and the solver then fails the step (the MPC falls back) instead of raising
+        X = Z.T
+        parts = [m._predict_with_gradient(X) for m in self.models]
         means = np.vstack([part[0] for part in parts])
         jac = np.vstack([part[1][:, j] for j in range(X.shape[1]) for part in parts])
         return means, jac, np.vstack([part[2] for part in parts])
