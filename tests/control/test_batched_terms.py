@@ -222,3 +222,27 @@ def test_batch_terms_check_the_shape_but_pass_non_finite_plans_through(gp_bundle
     Z[0, 1] = np.nan
     mean, _, _ = gp_bundle.batch_terms(Z)
     assert np.isnan(mean[:, 1]).all() and np.isfinite(mean[:, [0, 2]]).all()
+
+
+def test_from_learned_wires_the_fast_forms(gp_bundle, bnn, monkeypatch) -> None:
+    """The BNN gets its closed-form gradient and no batch; a GP from BATCH_MIN_POINTS on
+    gets the batch, but not with caution (the batch has no data-support inflation)."""
+    import bayesmpc.learning.gp as gp_module
+    from bayesmpc.learning.support import DataSupport
+
+    x, u, p = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("p")
+    nominal = ca.Function("f", [x, u, p], [0.9 * x])
+    args = (np.eye(2), [0.1, 0.1], state_features(2, 1))
+    bnns = IndependentOutputs([bnn, bnn], ("a", "b"))
+    model = HybridModel.from_learned(nominal, bnns, *args)
+    assert model.mismatch_batch is None and model.mismatch_gradient is not None
+    monkeypatch.setattr(gp_module, "BATCH_MIN_POINTS", 1)
+    assert HybridModel.from_learned(nominal, gp_bundle, *args).mismatch_batch is not None
+    support = DataSupport.from_inputs(_columns(30).T, inflation=[0.5, 2.0])
+    supported = IndependentOutputs(gp_bundle.models, ("a", "b"), support=support)
+    cautious = HybridModel.from_learned(nominal, supported, *args, caution=True)
+    assert cautious.mismatch_batch is None
+    z = np.array([1.0, 30.0])
+    want = np.array(supported.to_casadi(caution=True)(z)[1])
+    np.testing.assert_allclose(np.array(cautious.mismatch(z)[1]), want)
+    np.testing.assert_allclose(np.array(cautious.mismatch_gradient(z)[1]), want)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -107,6 +108,48 @@ class HybridModel:
                     f"shapes ({nd}, 1), ({nd}, 1), ({nd}, {nz}), got "
                     f"{shapes if shapes is not None else type(grad).__name__}"
                 )
+
+    @classmethod
+    def from_learned(
+        cls,
+        nominal: ca.Function,
+        learned: Any,
+        B: np.ndarray,
+        sigma_w: np.ndarray,
+        feature_map: ca.Function,
+        caution: bool = False,
+    ) -> HybridModel:
+        """A hybrid model of a fitted :class:`~bayesmpc.IndependentOutputs` ``learned``,
+        with its fast forms wired in.
+
+        ``mismatch`` is ``learned.to_casadi(caution=caution)`` (latent variance),
+        ``mismatch_gradient`` its :meth:`~bayesmpc.IndependentOutputs.to_casadi_with_gradient`
+        (the BNN's closed-form Jacobian) and ``mismatch_batch`` its
+        :meth:`~bayesmpc.IndependentOutputs.batch_terms` where that is the faster form
+        (:attr:`~bayesmpc.IndependentOutputs.fast_batch`, and not with ``caution``).
+
+        Example
+        -------
+        >>> import casadi as ca
+        >>> import numpy as np
+        >>> from bayesmpc import ExactGP, HybridModel, IndependentOutputs, state_features
+        >>> X = np.linspace(0.0, 1.0, 20)[:, None]
+        >>> gp = IndependentOutputs([ExactGP(n_restarts=0).fit(X, 0.1 * X[:, 0])], ("x",))
+        >>> x, u, p = ca.SX.sym("x"), ca.SX.sym("u"), ca.SX.sym("p")
+        >>> nominal = ca.Function("f", [x, u, p], [0.9 * x + 0.5 * u])
+        >>> model = HybridModel.from_learned(nominal, gp, np.eye(1), [1e-4], state_features(1, 1))
+        >>> round(float(model.mean_step()(1.0, 0.0, 0.0)), 3)  # 0.9 + 0.1
+        1.0
+        """
+        return cls(
+            nominal=nominal,
+            mismatch=learned.to_casadi(include_noise=False, caution=caution),
+            B=B,
+            sigma_w=sigma_w,
+            feature_map=feature_map,
+            mismatch_batch=learned.batch_terms if learned.fast_batch and not caution else None,
+            mismatch_gradient=learned.to_casadi_with_gradient(include_noise=False, caution=caution),
+        )
 
     @classmethod
     def known(cls, nominal: ca.Function, B: np.ndarray, sigma_w: np.ndarray) -> HybridModel:

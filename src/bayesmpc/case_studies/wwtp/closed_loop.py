@@ -206,14 +206,13 @@ def hybrid_model(
     wwtp: WWTPSettings, bundle: IndependentOutputs, caution: bool = False
 ) -> HybridModel:
     """The case study's hybrid model: B = I, features = states, Σ^w = diag(noise_std²)."""
-    return HybridModel(
-        nominal=nominal_step(wwtp),
-        mismatch=bundle.to_casadi(include_noise=False, caution=caution),
+    return HybridModel.from_learned(
+        nominal_step(wwtp),
+        bundle,
         B=np.eye(2),
         sigma_w=np.array(wwtp.noise_std) ** 2,
         feature_map=state_features(2, 1),
-        mismatch_batch=bundle.batch_terms if bundle.fast_batch and not caution else None,
-        mismatch_gradient=bundle.to_casadi_with_gradient(include_noise=False, caution=caution),
+        caution=caution,
     )
 
 
