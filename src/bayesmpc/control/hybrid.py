@@ -126,7 +126,8 @@ class HybridModel:
         ``mismatch_gradient`` its :meth:`~bayesmpc.IndependentOutputs.to_casadi_with_gradient`
         (the BNN's closed-form Jacobian) and ``mismatch_batch`` its
         :meth:`~bayesmpc.IndependentOutputs.batch_terms` where that is the faster form
-        (:attr:`~bayesmpc.IndependentOutputs.fast_batch`, and not with ``caution``).
+        (:attr:`~bayesmpc.IndependentOutputs.fast_batch`, and not with ``caution``). A GP of
+        fewer points, as in the tutorial, gains nothing from it over ``to_casadi``.
 
         Example
         -------
