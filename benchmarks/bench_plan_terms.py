@@ -39,7 +39,7 @@ from bench_smpc import exact_gp_of_size
 from bayesmpc import Regressor
 from bayesmpc.case_studies.wwtp.closed_loop import build_controller, load_models
 from bayesmpc.case_studies.wwtp.config import load_config
-from bayesmpc.control.coarse import StagewiseTerms, scaled_batch, scaled_gradient, segments
+from bayesmpc.control.coarse import StagewiseTerms, scaled_batch, scaled_outputs, segments
 from bayesmpc.io import write_json
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -55,7 +55,7 @@ def plan_terms_of(controller, bundle, form: str):
         batch = scaled_batch(bundle.batch_terms, m) if form == "numpy-batch" else None
         grad = bundle.to_casadi_with_gradient() if form == "sx-gradient" else None
         prop = dataclasses.replace(
-            prop, mismatch_batch=batch, mismatch_gradient=scaled_gradient(grad, m)
+            prop, mismatch_batch=batch, mismatch_gradient=scaled_outputs(grad, m, (1, 2, 1))
         )
         parts.append((start, stop, prop.plan_terms(stop - start, jit=True)))
     return parts[0][2] if len(parts) == 1 else StagewiseTerms(parts)

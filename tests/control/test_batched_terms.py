@@ -236,8 +236,15 @@ def test_from_learned_wires_the_fast_forms(gp_bundle, bnn, monkeypatch) -> None:
     bnns = IndependentOutputs([bnn, bnn], ("a", "b"))
     model = HybridModel.from_learned(nominal, bnns, *args)
     assert model.mismatch_batch is None and model.mismatch_gradient is not None
+    assert model.mismatch_mean is not None
     monkeypatch.setattr(gp_module, "BATCH_MIN_POINTS", 1)
-    assert HybridModel.from_learned(nominal, gp_bundle, *args).mismatch_batch is not None
+    batched = HybridModel.from_learned(nominal, gp_bundle, *args)
+    # the plan terms take the batch, so the SX gradient form is not built
+    assert batched.mismatch_batch is not None and batched.mismatch_gradient is None
+    z = np.array([1.0, 30.0])
+    want = 0.9 * z + np.array(gp_bundle.predict(z[None, :])[0]).ravel()
+    got = np.array(batched.mean_step()(z, 0.0, 0.0)).ravel()
+    np.testing.assert_allclose(got, want, rtol=1e-10)
     support = DataSupport.from_inputs(_columns(30).T, inflation=[0.5, 2.0])
     supported = IndependentOutputs(gp_bundle.models, ("a", "b"), support=support)
     cautious = HybridModel.from_learned(nominal, supported, *args, caution=True)
@@ -246,3 +253,72 @@ def test_from_learned_wires_the_fast_forms(gp_bundle, bnn, monkeypatch) -> None:
     want = np.array(supported.to_casadi(caution=True)(z)[1])
     np.testing.assert_allclose(np.array(cautious.mismatch(z)[1]), want)
     np.testing.assert_allclose(np.array(cautious.mismatch_gradient(z)[1]), want)
+
+
+def _fresh_gp(n: int, seed: int) -> ExactGP:
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([0.0, 10.0], [5.0, 60.0], size=(n, 2))
+    return ExactGP(n_restarts=0).fit(X, np.sin(X[:, 0]) + 0.01 * X[:, 1])
+
+
+def test_mean_form_equals_predict(gp_bundle, sparse_gp, bnn) -> None:
+    """``to_casadi_mean`` is the mean of ``predict`` (GP: kernel vector times weights; BNN:
+    that of its moments), and the bundle's stacks the outputs'."""
+    Z = _columns(5)
+    for model in (gp_bundle.models[0], sparse_gp):
+        got = np.array(model.to_casadi_mean().map(5)(Z)).ravel()
+        np.testing.assert_allclose(got, model.predict(Z.T)[0], rtol=1e-10, atol=1e-12)
+    bnn_z = np.random.default_rng(8).normal(size=(2, 5))
+    got = np.array(bnn.to_casadi_mean().map(5)(bnn_z)).ravel()
+    np.testing.assert_allclose(got, bnn.predict(bnn_z.T)[0], rtol=1e-10, atol=1e-12)
+    got = np.array(gp_bundle.to_casadi_mean().map(5)(Z))
+    np.testing.assert_allclose(got, gp_bundle.predict(Z.T)[0].T, rtol=1e-10, atol=1e-12)
+
+
+def test_large_gp_casadi_form_is_mx_and_expands_to_the_same(monkeypatch) -> None:
+    """From BATCH_MIN_POINTS kernel points on a GP's ``to_casadi`` is built from MX matrix
+    operations (not its O(n²) scalar variance); evaluated as it is, or expanded inside
+    an SX expression, it equals ``predict``."""
+    import bayesmpc.learning.gp as gp_module
+
+    small = _fresh_gp(30, 11)
+    assert small.to_casadi().class_name() == "SXFunction"
+    monkeypatch.setattr(gp_module, "BATCH_MIN_POINTS", 30)
+    big = _fresh_gp(30, 11)
+    fn = big.to_casadi()
+    assert fn.class_name() == "MXFunction"
+    Z = _columns(4)
+    mean, var = big.predict(Z.T)
+    for k in range(Z.shape[1]):
+        m, v = fn(Z[:, k])
+        assert float(m) == pytest.approx(mean[k], rel=1e-10)
+        assert float(v) == pytest.approx(var[k], rel=1e-8)
+    x = ca.SX.sym("x", 2)
+    inlined = ca.Function("inlined", [x], [*fn(x)])
+    assert inlined.class_name() == "SXFunction"
+    m, v = inlined(Z[:, 0])
+    assert float(m) == pytest.approx(mean[0], rel=1e-10)
+    assert float(v) == pytest.approx(var[0], rel=1e-8)
+    bundle = IndependentOutputs([big, small], ("a", "b"))
+    assert bundle.to_casadi().class_name() == "MXFunction"
+    np.testing.assert_allclose(
+        np.array(bundle.to_casadi()(Z[:, 1])[1]).ravel(),
+        bundle.predict(Z[:, 1][None, :])[1].ravel(),
+        rtol=1e-8,
+    )
+
+
+def test_mismatch_mean_of_the_wrong_shape_is_rejected(gp_bundle) -> None:
+    x, u, p = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("p")
+    nominal = ca.Function("f", [x, u, p], [0.9 * x])
+    z = ca.SX.sym("z", 2)
+    one_output = ca.Function("m", [z], [z[0]])
+    with pytest.raises(ValueError, match="mismatch_mean must be a CasADi function"):
+        HybridModel(
+            nominal,
+            gp_bundle.to_casadi(),
+            np.eye(2),
+            [0.1, 0.1],
+            state_features(2, 1),
+            mismatch_mean=one_output,
+        )

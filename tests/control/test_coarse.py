@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
 
 from bayesmpc import MPC, HybridModel, TrackingOCP, coarse_grid, repeat_step, state_features
-from bayesmpc.control.coarse import check_stage_steps, coarsened, segments
+from bayesmpc.control.coarse import check_stage_steps, coarsened, scaled_outputs, segments
 from bayesmpc.disturbances.base import DisturbanceModel, Forecast
 
 WEIGHTS = dict(
@@ -80,6 +82,11 @@ def test_coarsened_learned_mismatch_counts_m_times_correlated() -> None:
     mean, var = coarsened(model, 3).mismatch(2.0)
     assert float(mean) == pytest.approx(3 * 0.2)
     assert float(var) == pytest.approx(9 * 0.02)
+    with_mean = dataclasses.replace(model, mismatch_mean=ca.Function("m", [z], [0.1 * z]))
+    assert float(coarsened(with_mean, 3).mismatch_mean(2.0)) == pytest.approx(3 * 0.2)
+    assert coarsened(model, 3).mismatch_mean is None
+    with pytest.raises(ValueError, match="one exponent per output"):
+        scaled_outputs(learned, 3, (1,))
     # Σ⁺ = A² Σ + (m² σ_d² + m σ_w²) with A = 1 + 3 · 0.1
     sigma = float(coarsened(model.propagation(), 3).function()(2.0, 0.0, 0.0, 0.5))
     assert sigma == pytest.approx(1.3**2 * 0.5 + 9 * 0.02 + 3 * 0.01)

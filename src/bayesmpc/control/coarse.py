@@ -23,7 +23,7 @@ beyond a short horizon.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TypeVar
 
 import casadi as ca
@@ -102,33 +102,32 @@ def repeat_step(step: ca.Function, m: int) -> ca.Function:
     return ca.Function(f"{step.name()}_x{m}", [x, u, p], [xk], ["x", "u", "p"], ["x_next"])
 
 
-def scaled_mismatch(mismatch: ca.Function, m: int) -> ca.Function:
-    """``z -> (m μ_d(z), m² σ_d²(z))``: a learned mismatch counted ``m`` times, correlated."""
-    z = ca.SX.sym("z", mismatch.size1_in(0))
-    mean, var = mismatch(z)
-    return ca.Function(
-        f"{mismatch.name()}_x{m}", [z], [m * mean, m**2 * var], ["z"], ["mean", "var"]
-    )
+def scaled_outputs(fn: ca.Function | None, m: int, powers: Sequence[int]) -> ca.Function | None:
+    """``fn`` (one input) with output ``i`` multiplied by ``m**powers[i]``; None stays None.
 
-
-def scaled_gradient(gradient: ca.Function | None, m: int) -> ca.Function | None:
-    """``z -> (m μ_d, m² σ_d², m ∇μ_d)``: :func:`scaled_mismatch` of a mismatch with its
-    Jacobian (``mismatch_gradient``), or None."""
-    if gradient is None:
+    A learned mismatch counted ``m`` times, correlated, has mean ``m μ_d``, variance
+    ``m² σ_d²`` and Jacobian ``m ∇μ_d``: powers ``(1, 2)`` for ``mismatch``, ``(1, 2, 1)``
+    for ``mismatch_gradient``, ``(1,)`` for ``mismatch_mean``.
+    """
+    if fn is None:
         return None
-    z = ca.SX.sym("z", gradient.size1_in(0))
-    mean, var, jac = gradient(z)
+    if len(powers) != fn.n_out():
+        raise ValueError(f"powers must give one exponent per output ({fn.n_out()}), got {powers}")
+    z = ca.SX.sym("z", fn.sparsity_in(0))
+    outs = fn(z)
+    outs = [outs] if fn.n_out() == 1 else outs
     return ca.Function(
-        f"{gradient.name()}_x{m}",
+        f"{fn.name()}_x{m}",
         [z],
-        [m * mean, m**2 * var, m * jac],
-        ["z"],
-        ["mean", "var", "jac"],
+        [m**k * out for k, out in zip(powers, outs, strict=True)],
+        fn.name_in(),
+        fn.name_out(),
     )
 
 
 def scaled_batch(batch, m: int):
-    """:func:`scaled_mismatch` of a batched mismatch (``mismatch_batch``), or None."""
+    """A batched mismatch (``mismatch_batch``: mean, Jacobian, variance) counted ``m``
+    times, as :func:`scaled_outputs`; None stays None."""
     if batch is None:
         return None
 
@@ -153,14 +152,16 @@ def coarsened(model: M, m: int) -> M:
     check_int("m", m, minimum=1)
     if m == 1:
         return model
-    return dataclasses.replace(
-        model,  # type: ignore[type-var]
+    changes: dict = dict(
         nominal=repeat_step(model.nominal, m),  # type: ignore[attr-defined]
-        mismatch=scaled_mismatch(model.mismatch, m),  # type: ignore[attr-defined]
+        mismatch=scaled_outputs(model.mismatch, m, (1, 2)),  # type: ignore[attr-defined]
         sigma_w=m * np.asarray(model.sigma_w, dtype=float),  # type: ignore[attr-defined]
         mismatch_batch=scaled_batch(model.mismatch_batch, m),  # type: ignore[attr-defined]
-        mismatch_gradient=scaled_gradient(model.mismatch_gradient, m),  # type: ignore[attr-defined]
+        mismatch_gradient=scaled_outputs(model.mismatch_gradient, m, (1, 2, 1)),  # type: ignore[attr-defined]
     )
+    if hasattr(model, "mismatch_mean"):  # a HybridModel (a propagation has none)
+        changes["mismatch_mean"] = scaled_outputs(model.mismatch_mean, m, (1,))
+    return dataclasses.replace(model, **changes)  # type: ignore[type-var]
 
 
 class StagewiseTerms:

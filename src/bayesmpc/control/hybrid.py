@@ -48,7 +48,10 @@ class HybridModel:
     ``mismatch_gradient`` (optional, e.g. :meth:`IndependentOutputs.to_casadi_with_gradient`)
     is ``z -> (mean, var, jac (nd × nz))``: the mismatch with the Jacobian of its mean,
     which the plan terms then take instead of differentiating ``mismatch`` (for the BNN
-    about 3x cheaper).
+    about 3x cheaper). ``mismatch_mean`` (optional, e.g.
+    :meth:`IndependentOutputs.to_casadi_mean`) is ``z -> mean`` alone: :meth:`mean_step`,
+    the model an NLP inlines, takes it instead of ``mismatch`` (an exact GP's mean is
+    O(n) to build, its variance O(n²)).
 
     Example
     -------
@@ -73,6 +76,7 @@ class HybridModel:
     feature_map: ca.Function
     mismatch_batch: MismatchBatch | None = None
     mismatch_gradient: ca.Function | None = None
+    mismatch_mean: ca.Function | None = None
 
     def __post_init__(self) -> None:
         nx, nu = self.nominal.size1_in(0), self.nominal.size1_in(1)
@@ -109,6 +113,21 @@ class HybridModel:
                     f"{shapes if shapes is not None else type(grad).__name__}"
                 )
 
+        mean = self.mismatch_mean
+        if mean is not None:
+            ok = isinstance(mean, ca.Function) and mean.n_in() == 1 and mean.n_out() == 1
+            if not ok or mean.size_in(0) != self.mismatch.size_in(0) or mean.size_out(0) != (nd, 1):
+                raise ValueError(
+                    f"mismatch_mean must be a CasADi function z ({self.mismatch.size1_in(0)}, 1) "
+                    f"-> mean ({nd}, 1), got "
+                    + (
+                        f"{mean.size_in(0) if mean.n_in() else None} -> "
+                        f"{[mean.size_out(i) for i in range(mean.n_out())]}"
+                        if isinstance(mean, ca.Function)
+                        else type(mean).__name__
+                    )
+                )
+
     @classmethod
     def from_learned(
         cls,
@@ -123,11 +142,13 @@ class HybridModel:
         with its fast forms wired in.
 
         ``mismatch`` is ``learned.to_casadi(caution=caution)`` (latent variance),
-        ``mismatch_gradient`` its :meth:`~bayesmpc.IndependentOutputs.to_casadi_with_gradient`
-        (the BNN's closed-form Jacobian) and ``mismatch_batch`` its
-        :meth:`~bayesmpc.IndependentOutputs.batch_terms` where that is the faster form
-        (:attr:`~bayesmpc.IndependentOutputs.fast_batch`, and not with ``caution``). A GP of
-        fewer points, as in the tutorial, gains nothing from it over ``to_casadi``.
+        ``mismatch_mean`` its :meth:`~bayesmpc.IndependentOutputs.to_casadi_mean`,
+        ``mismatch_batch`` its :meth:`~bayesmpc.IndependentOutputs.batch_terms` where that
+        is the faster form (:attr:`~bayesmpc.IndependentOutputs.fast_batch`, and not with
+        ``caution``), and otherwise ``mismatch_gradient`` its
+        :meth:`~bayesmpc.IndependentOutputs.to_casadi_with_gradient` (the BNN's
+        closed-form Jacobian). A GP of fewer points, as in the tutorial, gains nothing
+        from it over ``to_casadi``.
 
         Example
         -------
@@ -142,14 +163,20 @@ class HybridModel:
         >>> round(float(model.mean_step()(1.0, 0.0, 0.0)), 3)  # 0.9 + 0.1
         1.0
         """
+        batch = learned.fast_batch and not caution
         return cls(
             nominal=nominal,
             mismatch=learned.to_casadi(include_noise=False, caution=caution),
             B=B,
             sigma_w=sigma_w,
             feature_map=feature_map,
-            mismatch_batch=learned.batch_terms if learned.fast_batch and not caution else None,
-            mismatch_gradient=learned.to_casadi_with_gradient(include_noise=False, caution=caution),
+            mismatch_batch=learned.batch_terms if batch else None,
+            mismatch_gradient=(
+                None
+                if batch
+                else learned.to_casadi_with_gradient(include_noise=False, caution=caution)
+            ),
+            mismatch_mean=learned.to_casadi_mean(),
         )
 
     @classmethod
@@ -179,12 +206,19 @@ class HybridModel:
         return cls(nominal, nothing, B, sigma_w, state_features(nx, nu))
 
     def mean_step(self) -> ca.Function:
-        """``(x, u, p) -> f(x, u, p) + B μ_d(features(x, u))`` (the certainty-equivalent model)."""
+        """``(x, u, p) -> f(x, u, p) + B μ_d(features(x, u))`` (the certainty-equivalent
+        model), with ``mismatch_mean`` if given. Built once per model."""
+        cached = self.__dict__.get("_mean_step")
+        if cached is not None:
+            return cached
         nx, nu, npar = (self.nominal.size1_in(i) for i in range(3))
         x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar)
-        mean_d, _ = self.mismatch(self.feature_map(x, u))
+        z = self.feature_map(x, u)
+        mean_d = self.mismatch_mean(z) if self.mismatch_mean is not None else self.mismatch(z)[0]
         x_next = self.nominal(x, u, p) + ca.DM(self.B) @ mean_d
-        return ca.Function("hybrid_step", [x, u, p], [x_next], ["x", "u", "p"], ["x_next"])
+        fn = ca.Function("hybrid_step", [x, u, p], [x_next], ["x", "u", "p"], ["x_next"])
+        object.__setattr__(self, "_mean_step", fn)
+        return fn
 
     @property
     def n_features(self) -> int:

@@ -130,7 +130,7 @@ class Regressor(abc.ABC):
         """
         self._require_fitted()
         if include_noise not in self._casadi_cache:
-            x = ca.SX.sym("x", self.n_features)
+            x = self._casadi_symbol_type().sym("x", self.n_features)
             mean, var = self._casadi_expr(x)
             if include_noise:
                 var = var + self.noise_variance
@@ -138,6 +138,34 @@ class Regressor(abc.ABC):
                 f"{self.kind.replace('-', '_')}_predict", [x], [mean, var], ["x"], ["mean", "var"]
             )
         return self._casadi_cache[include_noise]
+
+    def _casadi_symbol_type(self) -> type:
+        """``ca.SX`` or ``ca.MX``: the symbols :meth:`to_casadi` is built from (SX by
+        default: fastest to evaluate; a model whose scalar expression is too large to
+        build up front takes MX matrix operations, which an SX caller expands)."""
+        return ca.SX
+
+    def to_casadi_mean(self) -> ca.Function:
+        """CasADi function ``x (d,1) -> mean (1,1)``: the mean of :meth:`to_casadi` alone.
+
+        What an NLP with the learned mean inlined needs. For a GP it costs O(n d) to
+        build, where the variance's expression costs O(n²).
+        """
+        self._require_fitted()
+        if "mean" not in self._casadi_cache:
+            x = ca.SX.sym("x", self.n_features)
+            self._casadi_cache["mean"] = ca.Function(
+                f"{self.kind.replace('-', '_')}_mean",
+                [x],
+                [self._casadi_mean_expr(x)],
+                ["x"],
+                ["mean"],
+            )
+        return self._casadi_cache["mean"]
+
+    def _casadi_mean_expr(self, x: ca.SX) -> ca.SX:
+        """Symbolic mean; by default that of :meth:`_casadi_expr`."""
+        return self._casadi_expr(x)[0]
 
     def to_casadi_with_gradient(self, include_noise: bool = False) -> ca.Function:
         """CasADi function ``x (d,1) -> (mean, var, grad (d,1))``: :meth:`to_casadi`

@@ -359,6 +359,13 @@ class _GPBase(Regressor):
         from ``bayesmpc.learning.gp.BATCH_MIN_POINTS`` kernel points on."""
         return self._kernel_points()[0].shape[0] >= BATCH_MIN_POINTS
 
+    def _casadi_symbol_type(self) -> type:
+        """MX from :attr:`fast_batch` sizes on: the variance's scalar expression has O(n²)
+        operations (seconds to build at 1,000 points), which a plan evaluated by
+        :meth:`predict_with_gradient` never needs; MX builds it as a few matrix
+        operations, expanded only by a caller that inlines it."""
+        return ca.MX if self.fast_batch else ca.SX
+
     def _kernel_points(self) -> tuple[np.ndarray, np.ndarray]:
         """The points the prediction's kernel vector is taken against (standardized, (n,
         d)) and the weights of the mean, ``mean = k(x, points) @ weights``."""
@@ -404,6 +411,13 @@ class _GPBase(Regressor):
         v = np.concatenate(variances) if variances else np.zeros(0)
         ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
         return m * ys + ym, v * (ys * ys)
+
+    def _casadi_mean_expr(self, x: ca.SX) -> ca.SX:
+        assert self._x_scaler is not None and self._y_scaler is not None
+        points, weights = self._kernel_points()
+        k = se_ard_sx(self._x_scaler.transform_sym(x), points, self._lengthscales, self._sf2)
+        ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
+        return ca.dot(k, ca.DM(weights)) * ys + ym
 
     def _casadi_expr(self, x: ca.SX) -> tuple[ca.SX, ca.SX]:
         assert self._x_scaler is not None and self._y_scaler is not None

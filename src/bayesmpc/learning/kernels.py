@@ -70,12 +70,13 @@ def se_ard_sx(
 ) -> ca.SX:
     """Symbolic kernel vector ``k(x, points[i])``, shape (m, 1), for a (d, 1) SX ``x``.
 
-    ``points`` is a constant (m, d) array; cost is O(m d) SX operations.
+    ``points`` is a constant (m, d) array; cost is O(m d) SX operations. An MX ``x``
+    gives O(d) matrix operations instead.
     """
     lengthscales = np.asarray(lengthscales, dtype=float)
     P = points / lengthscales
     s = x / ca.DM(lengthscales)
-    r2 = ca.SX.zeros(P.shape[0], 1)
+    r2 = type(x).zeros(P.shape[0], 1)
     for j in range(P.shape[1]):
         diff = s[j] - ca.DM(P[:, j])
         r2 = r2 + diff * diff

@@ -126,8 +126,10 @@ class IndependentOutputs:
                     )
                 self._casadi[key] = self.support.wrap(self.to_casadi(include_noise))
                 return self._casadi[key]
-            x = ca.SX.sym("x", self.n_features)
-            outs = [m.to_casadi(include_noise)(x) for m in self.models]
+            fns = [m.to_casadi(include_noise) for m in self.models]
+            mx = any(fn.class_name() == "MXFunction" for fn in fns)  # kept unexpanded
+            x = (ca.MX if mx else ca.SX).sym("x", self.n_features)
+            outs = [fn(x) for fn in fns]
             self._casadi[key] = ca.Function(
                 "mismatch",
                 [x],
@@ -135,6 +137,18 @@ class IndependentOutputs:
                 ["x"],
                 ["mean", "var"],
             )
+        return self._casadi[key]
+
+    def to_casadi_mean(self) -> ca.Function:
+        """CasADi function ``x -> mean`` (n_outputs, 1): the mean of :meth:`to_casadi`
+        alone, from each output's :meth:`~bayesmpc.Regressor.to_casadi_mean` (for a GP
+        O(n) to build where the variance is O(n²)). This is
+        :class:`~bayesmpc.HybridModel`'s ``mismatch_mean``."""
+        key = ("mean",)
+        if key not in self._casadi:
+            x = ca.SX.sym("x", self.n_features)
+            mean = ca.vertcat(*[m.to_casadi_mean()(x) for m in self.models])
+            self._casadi[key] = ca.Function("mismatch_mean", [x], [mean], ["x"], ["mean"])
         return self._casadi[key]
 
     def to_casadi_with_gradient(
