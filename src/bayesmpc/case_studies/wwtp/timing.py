@@ -88,7 +88,7 @@ class TimingSettings(Settings):
     """Settings of the computation-time study (spec section 8)."""
 
     gp_sizes: tuple[int, ...] = setting(
-        (10, 25, 50, 100, 200, 350, 500),
+        (10, 25, 50, 100, 200, 350, 500, 750, 1000, 1500),
         "training-set sizes of the exact GPs, points, increasing (random nested subsets of "
         "the train split)",
     )
