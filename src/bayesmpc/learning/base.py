@@ -126,7 +126,9 @@ class Regressor(abc.ABC):
     def to_casadi(self, include_noise: bool = False) -> ca.Function:
         """CasADi function ``x (d,1) -> (mean (1,1), var (1,1))`` equal to :meth:`predict`.
 
-        It is built from SX, works on SX and MX arguments and is differentiable.
+        It is built from SX (a GP from ``gp.BATCH_MIN_POINTS`` points on: MX matrix
+        operations, see :meth:`to_casadi_mean`), works on SX and MX arguments and is
+        differentiable.
         """
         self._require_fitted()
         if include_noise not in self._casadi_cache:
