@@ -113,7 +113,8 @@ def scaled_outputs(fn: ca.Function | None, m: int, powers: Sequence[int]) -> ca.
         return None
     if len(powers) != fn.n_out():
         raise ValueError(f"powers must give one exponent per output ({fn.n_out()}), got {powers}")
-    z = ca.SX.sym("z", fn.sparsity_in(0))
+    sym = ca.MX if fn.class_name() == "MXFunction" else ca.SX  # an MX form stays unexpanded
+    z = sym.sym("z", fn.sparsity_in(0))
     outs = fn(z)
     outs = [outs] if fn.n_out() == 1 else outs
     return ca.Function(
