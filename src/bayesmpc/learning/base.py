@@ -225,8 +225,12 @@ class Regressor(abc.ABC):
         return self._predict_with_gradient(X)
 
     def _predict_with_gradient(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Generic :meth:`predict_with_gradient`: :meth:`to_casadi_with_gradient`, mapped."""
-        mean, var, grad = self.to_casadi_with_gradient().map(X.shape[0])(X.T)
+        """Generic :meth:`predict_with_gradient`: :meth:`to_casadi_with_gradient`, mapped
+        (the map built once per number of inputs)."""
+        key = f"gradient_map_{X.shape[0]}"
+        if key not in self._casadi_cache:
+            self._casadi_cache[key] = self.to_casadi_with_gradient().map(X.shape[0])
+        mean, var, grad = self._casadi_cache[key](X.T)
         return np.array(mean).ravel(), np.array(grad).T, np.array(var).ravel()
 
     def summary(self) -> dict[str, Any]:
