@@ -115,17 +115,16 @@ class HybridModel:
 
         mean = self.mismatch_mean
         if mean is not None:
-            ok = isinstance(mean, ca.Function) and mean.n_in() == 1 and mean.n_out() == 1
-            if not ok or mean.size_in(0) != self.mismatch.size_in(0) or mean.size_out(0) != (nd, 1):
+            nz = self.mismatch.size1_in(0)
+            shapes = (
+                (mean.size_in(0), mean.size_out(0))
+                if isinstance(mean, ca.Function) and mean.n_in() == 1 and mean.n_out() == 1
+                else None
+            )
+            if shapes != ((nz, 1), (nd, 1)):
                 raise ValueError(
-                    f"mismatch_mean must be a CasADi function z ({self.mismatch.size1_in(0)}, 1) "
-                    f"-> mean ({nd}, 1), got "
-                    + (
-                        f"{mean.size_in(0) if mean.n_in() else None} -> "
-                        f"{[mean.size_out(i) for i in range(mean.n_out())]}"
-                        if isinstance(mean, ca.Function)
-                        else type(mean).__name__
-                    )
+                    f"mismatch_mean must be a CasADi function z ({nz}, 1) -> mean ({nd}, 1), "
+                    f"got {shapes if shapes is not None else type(mean).__name__}"
                 )
 
     @classmethod
