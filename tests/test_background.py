@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import os
+import subprocess
+import sys
 import time
 
 import pytest
@@ -56,3 +58,24 @@ def test_bad_use_is_a_clear_error():
             bg.start("a", lambda: 2)
         with pytest.raises(KeyError, match="no background task named 'b'"):
             bg.join("b")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal: Linux")
+def test_a_worker_whose_parent_died_while_it_started_exits_at_once():
+    """The initializer arms the parent-death signal; a parent already gone by then (its pid
+    is no longer the worker's parent) makes the worker exit instead of run as an orphan."""
+    code = (
+        "import os, sys\n"
+        "from bayesmpc.background import _die_with_parent\n"
+        "_die_with_parent(int(sys.argv[1]))\n"
+        "print('alive')\n"
+    )
+    own_parent = os.getpid()  # the subprocess's parent is this test process
+    alive = subprocess.run(
+        [sys.executable, "-c", code, str(own_parent)], capture_output=True, text=True
+    )
+    assert alive.returncode == 0 and alive.stdout.strip() == "alive"
+    gone = subprocess.run(
+        [sys.executable, "-c", code, str(own_parent + 1_000_000)], capture_output=True, text=True
+    )
+    assert gone.returncode == 1 and gone.stdout == ""

@@ -35,12 +35,19 @@ class BackgroundStoppedError(RuntimeError):
     """A background task was abandoned because its :class:`Background` was closed."""
 
 
-def _die_with_parent() -> None:
-    """Worker initializer: on Linux, have the kernel kill this process when its parent dies."""
+def _die_with_parent(parent_pid: int | None = None) -> None:
+    """Worker initializer: on Linux, have the kernel kill this process when its parent dies.
+
+    ``parent_pid`` is the pid of the process that started the worker: a parent killed
+    while the worker was still starting (before this ran) is already gone, and the
+    worker exits at once instead of running a queued task as an orphan.
+    """
     if sys.platform.startswith("linux"):
         # without prctl the worker may outlive a killed parent
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)  # the parent died before the death signal was armed
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
 
 
@@ -103,7 +110,7 @@ class Background:
             saved = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}
             os.environ.update(SINGLE_THREAD_ENV)  # inherited by the spawned worker
             try:
-                self._pool = context.Pool(1, initializer=_die_with_parent)
+                self._pool = context.Pool(1, initializer=_die_with_parent, initargs=(os.getpid(),))
             finally:
                 for key, value in saved.items():
                     if value is None:
