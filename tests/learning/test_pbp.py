@@ -201,6 +201,24 @@ def test_closed_form_gradient_equals_differentiating_the_moments(hidden):
     np.testing.assert_allclose((m, v), model.predict(Xt), rtol=1e-10, atol=1e-12)
 
 
+def test_generic_batch_gradient_keeps_a_bounded_number_of_maps():
+    """predict_with_gradient maps the gradient form once per input count and keeps only
+    the last GRADIENT_MAPS_KEPT counts; every count still matches predict."""
+    from bayesmpc.learning.base import GRADIENT_MAPS_KEPT
+
+    X, y = toy_data(60)
+    model = PBPNetwork(hidden=(6,), n_epochs=2, seed=2).fit(X, y)
+    Xt, _ = toy_data(GRADIENT_MAPS_KEPT + 3, seed=6)
+    for n in range(1, GRADIENT_MAPS_KEPT + 3):
+        m, _, v = model.predict_with_gradient(Xt[:n])
+        np.testing.assert_allclose((m, v), model.predict(Xt[:n]), rtol=1e-10, atol=1e-12)
+    maps = model._casadi_cache["gradient_maps"]
+    assert sorted(maps) == list(range(3, GRADIENT_MAPS_KEPT + 3))
+    first = maps[GRADIENT_MAPS_KEPT + 2]
+    model.predict_with_gradient(Xt)
+    assert model._casadi_cache["gradient_maps"][GRADIENT_MAPS_KEPT + 2] is first
+
+
 def test_same_seed_same_model_different_seed_differs():
     X, y = toy_data(80)
     Xt, _ = toy_data(20, seed=4)

@@ -29,6 +29,7 @@ from typing import TypeVar
 import casadi as ca
 import numpy as np
 
+from bayesmpc.learning.base import symbol_type
 from bayesmpc.validation import check_int
 
 M = TypeVar("M")
@@ -113,8 +114,7 @@ def scaled_outputs(fn: ca.Function | None, m: int, powers: Sequence[int]) -> ca.
         return None
     if len(powers) != fn.n_out():
         raise ValueError(f"powers must give one exponent per output ({fn.n_out()}), got {powers}")
-    sym = ca.MX if fn.class_name() == "MXFunction" else ca.SX  # an MX form stays unexpanded
-    z = sym.sym("z", fn.sparsity_in(0))
+    z = symbol_type(fn).sym("z", fn.sparsity_in(0))
     outs = fn(z)
     outs = [outs] if fn.n_out() == 1 else outs
     return ca.Function(
@@ -142,6 +142,15 @@ def scaled_batch(batch, m: int):
     return scaled
 
 
+LEARNED_OUTPUT_POWERS: dict[str, tuple[int, ...]] = {
+    "mismatch": (1, 2),
+    "mismatch_gradient": (1, 2, 1),
+    "mismatch_mean": (1,),
+}
+"""The learned-function fields of a model or propagation and the power of ``m`` that each
+output takes over a coarse stage (:func:`scaled_outputs`); absent fields are skipped."""
+
+
 def coarsened(model: M, m: int) -> M:
     """A hybrid model or its propagation over one coarse stage of ``m`` intervals.
 
@@ -153,15 +162,15 @@ def coarsened(model: M, m: int) -> M:
     check_int("m", m, minimum=1)
     if m == 1:
         return model
+    fields = {f.name for f in dataclasses.fields(model)}  # type: ignore[arg-type]
     changes: dict = dict(
         nominal=repeat_step(model.nominal, m),  # type: ignore[attr-defined]
-        mismatch=scaled_outputs(model.mismatch, m, (1, 2)),  # type: ignore[attr-defined]
         sigma_w=m * np.asarray(model.sigma_w, dtype=float),  # type: ignore[attr-defined]
         mismatch_batch=scaled_batch(model.mismatch_batch, m),  # type: ignore[attr-defined]
-        mismatch_gradient=scaled_outputs(model.mismatch_gradient, m, (1, 2, 1)),  # type: ignore[attr-defined]
     )
-    if hasattr(model, "mismatch_mean"):  # a HybridModel (a propagation has none)
-        changes["mismatch_mean"] = scaled_outputs(model.mismatch_mean, m, (1,))
+    for name, powers in LEARNED_OUTPUT_POWERS.items():
+        if name in fields:
+            changes[name] = scaled_outputs(getattr(model, name), m, powers)
     return dataclasses.replace(model, **changes)  # type: ignore[type-var]
 
 

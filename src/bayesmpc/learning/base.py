@@ -24,6 +24,20 @@ class NotFittedError(RuntimeError):
     """A regressor was used before :meth:`Regressor.fit`."""
 
 
+GRADIENT_MAPS_KEPT = 4
+"""How many input counts' mapped gradient functions a regressor keeps (a plan needs one
+per segment length of its stage grid)."""
+
+
+def symbol_type(fn: ca.Function) -> type:
+    """``ca.MX`` if ``fn`` is built from MX (a large GP's form), else ``ca.SX``.
+
+    A caller that wraps ``fn`` in a new function builds it from these symbols, so that an
+    MX form stays unexpanded (expanding it to scalars is what a large GP avoids).
+    """
+    return ca.MX if fn.class_name() == "MXFunction" else ca.SX
+
+
 def check_training_data(X: Any, y: Any, min_points: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Validate training inputs ``X`` (n, d) and targets ``y`` (n,) with clear errors."""
     X = as_finite_array("X", X, ndim=2)
@@ -59,7 +73,7 @@ class Regressor(abc.ABC):
     def __init__(self) -> None:
         self._fitted = False
         self._n_features: int | None = None
-        self._casadi_cache: dict[bool | str, ca.Function] = {}
+        self._casadi_cache: dict[bool | str, Any] = {}
 
     # -- public API -------------------------------------------------------------------
     @classmethod
@@ -226,11 +240,14 @@ class Regressor(abc.ABC):
 
     def _predict_with_gradient(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Generic :meth:`predict_with_gradient`: :meth:`to_casadi_with_gradient`, mapped
-        (the map built once per number of inputs)."""
-        key = f"gradient_map_{X.shape[0]}"
-        if key not in self._casadi_cache:
-            self._casadi_cache[key] = self.to_casadi_with_gradient().map(X.shape[0])
-        mean, var, grad = self._casadi_cache[key](X.T)
+        (the maps of the last :data:`GRADIENT_MAPS_KEPT` input counts are kept)."""
+        maps = self._casadi_cache.setdefault("gradient_maps", {})
+        n = X.shape[0]
+        if n not in maps:
+            if len(maps) >= GRADIENT_MAPS_KEPT:
+                del maps[next(iter(maps))]  # the oldest
+            maps[n] = self.to_casadi_with_gradient().map(n)
+        mean, var, grad = maps[n](X.T)
         return np.array(mean).ravel(), np.array(grad).T, np.array(var).ravel()
 
     def summary(self) -> dict[str, Any]:

@@ -392,9 +392,10 @@ class _GPBase(Regressor):
         ell2 = np.asarray(self._lengthscales, dtype=float) ** 2
         grad = ((Ks * weights) @ points - Xs * mean[:, None]) / ell2
         var = np.maximum(self._variance_std(Ks), VARIANCE_FLOOR * self._sf2)
-        ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
+        ys = float(self._y_scaler.scale[0])
         sd = np.asarray(self._x_scaler.scale, dtype=float)
-        return mean * ys + ym, grad * (ys / sd), var * (ys * ys)
+        mean, var = self._unscale(mean, var)
+        return mean, grad * (ys / sd), var
 
     def _casadi_std(self, xs: ca.SX) -> tuple[ca.SX, ca.SX]:
         raise NotImplementedError
@@ -409,22 +410,27 @@ class _GPBase(Regressor):
             variances.append(np.maximum(v, VARIANCE_FLOOR * self._sf2))
         m = np.concatenate(means) if means else np.zeros(0)
         v = np.concatenate(variances) if variances else np.zeros(0)
+        return self._unscale(m, v)
+
+    def _unscale(self, mean: Any, var: Any = None) -> Any:
+        """Standardized mean (and variance) in the output's units: NumPy or CasADi.
+
+        Returns the mean alone if ``var`` is ``None``, else ``(mean, var)``.
+        """
+        assert self._y_scaler is not None
         ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
-        return m * ys + ym, v * (ys * ys)
+        return mean * ys + ym if var is None else (mean * ys + ym, var * (ys * ys))
 
     def _casadi_mean_expr(self, x: ca.SX) -> ca.SX:
-        assert self._x_scaler is not None and self._y_scaler is not None
+        assert self._x_scaler is not None
         points, weights = self._kernel_points()
         k = se_ard_sx(self._x_scaler.transform_sym(x), points, self._lengthscales, self._sf2)
-        ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
-        return ca.dot(k, ca.DM(weights)) * ys + ym
+        return self._unscale(ca.dot(k, ca.DM(weights)))
 
     def _casadi_expr(self, x: ca.SX) -> tuple[ca.SX, ca.SX]:
-        assert self._x_scaler is not None and self._y_scaler is not None
+        assert self._x_scaler is not None
         m, v = self._casadi_std(self._x_scaler.transform_sym(x))
-        v = ca.fmax(v, VARIANCE_FLOOR * self._sf2)
-        ym, ys = float(self._y_scaler.mean[0]), float(self._y_scaler.scale[0])
-        return m * ys + ym, v * (ys * ys)
+        return self._unscale(m, ca.fmax(v, VARIANCE_FLOOR * self._sf2))
 
     # -- summary and persistence -----------------------------------------------------------
     def _common_summary(self) -> dict[str, Any]:

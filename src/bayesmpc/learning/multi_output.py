@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 
 from bayesmpc.io import ArtifactError, read_json, write_json
-from bayesmpc.learning.base import Regressor
+from bayesmpc.learning.base import Regressor, symbol_type
 from bayesmpc.learning.registry import regressor_class
 from bayesmpc.learning.support import DataSupport
 from bayesmpc.validation import as_finite_array
@@ -127,7 +127,7 @@ class IndependentOutputs:
                 self._casadi[key] = self.support.wrap(self.to_casadi(include_noise))
                 return self._casadi[key]
             fns = [m.to_casadi(include_noise) for m in self.models]
-            mx = any(fn.class_name() == "MXFunction" for fn in fns)  # kept unexpanded
+            mx = any(symbol_type(fn) is ca.MX for fn in fns)
             x = (ca.MX if mx else ca.SX).sym("x", self.n_features)
             outs = [fn(x) for fn in fns]
             self._casadi[key] = ca.Function(
