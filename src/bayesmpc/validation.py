@@ -15,10 +15,13 @@ def as_finite_array(
 
     ``shape`` entries of ``None`` match any length.
     """
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be numeric, got {type(value).__name__}") from exc
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        arr = value  # the common case in a control loop: no conversion
+    else:
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise TypeError(f"{name} must be numeric, got {type(value).__name__}") from exc
     if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name} must be {ndim}-D, got an array of shape {arr.shape}")
     if shape is not None and (
@@ -27,7 +30,7 @@ def as_finite_array(
     ):
         want = tuple("any" if s is None else s for s in shape)
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite; it contains NaN or infinite values")
     return arr
 

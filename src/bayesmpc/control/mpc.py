@@ -211,8 +211,11 @@ class MPC:
             np.asarray(u_init, dtype=float).ravel() if u_init is not None else self.u_ref.copy()
         )
         self._sigma0 = sigma0
+        self._sigma0_v = self._sigma0_vech()
         self.reset()
         self._lbx, self._ubx = self._static_variable_bounds()
+        x1 = self.layout.x[1]
+        self._bounded_x1 = bool(np.any(np.isfinite(self._lbx[x1]) | np.isfinite(self._ubx[x1])))
         self._lbg = np.zeros(self.layout.n_g)
         self._ubg = np.zeros(self.layout.n_g)
         self.stats = StepStats()
@@ -221,6 +224,12 @@ class MPC:
         self._vech_diag = np.array([idx.index((i, i)) for i in range(ocp.nx)], dtype=int)
         self._vech_soft = self._vech_diag[list(ocp.soft_states)]
         self._input_spread = self._input_spread_weights()
+        finite_u = np.isfinite(ocp.u_lb) & np.isfinite(ocp.u_ub)
+        self._input_quantile = (
+            None
+            if self._input_spread is None
+            else ocp.quantile(finite_u, probability=ocp.chance_probability[0])
+        )
 
     @classmethod
     def from_settings(
@@ -328,7 +337,7 @@ class MPC:
         params[lay.p_uref] = self.u_ref
         params[lay.p_uprev] = self.u_prev
         if lay.sigma.size:
-            params[lay.p_sigma0] = self._sigma0_vech()
+            params[lay.p_sigma0] = self._sigma0_v
         lbx, ubx = self._lbx.copy(), self._ubx.copy()
         lbx[lay.x[0]] = ubx[lay.x[0]] = x / ocp.x_scale
         if lay.sigma.size:
@@ -346,8 +355,7 @@ class MPC:
         # learned terms along the current guess and re-solves (the first pass uses the
         # shifted previous plan); otherwise one pass solves the NLP itself.
         passes = self.passes if self._terms_fn is not None else 1
-        bounded_x1 = bool(np.any(np.isfinite(lbx[lay.x[1]]) | np.isfinite(ubx[lay.x[1]])))
-        for relaxed in (False, True) if bounded_x1 else (False,):
+        for relaxed in (False, True) if self._bounded_x1 else (False,):
             if relaxed:  # the failed solve's retry: x_1's state bounds removed
                 lbx[lay.x[1]], ubx[lay.x[1]] = -np.inf, np.inf
             success, sol, st, w, sigma_plan, n_iter = self._solve_passes(
@@ -396,7 +404,7 @@ class MPC:
             self._lam_x0 = self._lam_g0 = None
             if self._w0 is not None:
                 self._w0 = self._shift(self._w0)
-        u = np.clip(u, ocp.u_lb, ocp.u_ub)
+        u = np.minimum(np.maximum(u, ocp.u_lb), ocp.u_ub)
         self.u_prev = u
         return u
 
@@ -433,7 +441,7 @@ class MPC:
                     params[lay.p_lin] = np.vstack([mean_d, jac_d, z]).T.ravel()
                 if ocp.propagation is not None and not ocp.covariance_in_nlp:
                     sigma_plan = ocp.propagation.rollout_from_terms(
-                        A, var_d, self._sigma0_vech(), E, param_cov, jit=self.jit
+                        A, var_d, self._sigma0_v, E, param_cov, jit=self.jit
                     )
                     std = self._soft_std(sigma_plan)
                     self._tighten_inputs(sigma_plan, lbx, ubx)
@@ -474,6 +482,7 @@ class MPC:
         return mean, np.asarray(fc.cov, dtype=float)
 
     def _sigma0_vech(self) -> np.ndarray:
+        """vech of the initial state covariance ``sigma0`` (zeros without one)."""
         n = self.ocp.nx
         S0 = np.zeros((n, n)) if self._sigma0 is None else np.asarray(self._sigma0, float)
         return np.array([S0[i, j] for i, j in vech_indices(n)])
@@ -529,8 +538,7 @@ class MPC:
         if self._input_spread is None:
             return
         std_u = np.sqrt(np.maximum(sigma[: ocp.horizon] @ self._input_spread, 0.0))
-        finite = np.isfinite(ocp.u_lb) & np.isfinite(ocp.u_ub)
-        q = ocp.quantile(finite, probability=ocp.chance_probability[0])
+        q = self._input_quantile
         lo = ocp.u_lb + q * std_u
         hi = ocp.u_ub - q * std_u
         mid = 0.5 * (ocp.u_lb + ocp.u_ub)

@@ -312,7 +312,7 @@ class CovariancePropagation:
         the recursion (:meth:`rollout_function`).
         """
         N = A.shape[1]
-        if E is None or param_cov is None or not np.any(param_cov):
+        if E is None or param_cov is None or not np.asarray(param_cov).any():
             return self.rollout_function(N, jit=jit)(A, var_d, sigma0_vech)[0].T
         fn = self.rollout_function(N, E.shape[0] // self.nx, jit)
         return fn(A, var_d, sigma0_vech, E, param_cov)[0].T

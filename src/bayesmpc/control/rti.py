@@ -31,6 +31,7 @@ and its multipliers of the original constraints are those of the NLP.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -290,6 +291,7 @@ class RTISolver:
         self._con_order = con_order
         self._src = np.concatenate([np.arange(self.n_w), copy_of])[var_order]
         self._is_copy = var_order >= self.n_w
+        self._has_copies = bool(np.any(self._is_copy))
         # rows of the extras: w[copy_of] - extra = 0
         self._g_pos = np.empty(self.n_g + n_e, dtype=int)
         self._g_pos[con_order] = np.arange(self.n_g + n_e)
@@ -300,6 +302,7 @@ class RTISolver:
         # the build time of a large NLP (an exact GP inlined in every stage)
         reordered = bool(n_e) or not np.array_equal(var_order, np.arange(self.n_w))
         reordered = reordered or not np.array_equal(con_order, np.arange(self.n_g))
+        self._identity = not reordered  # QP and NLP orders agree: slices, no index arrays
         if not reordered:
             V, g_all, grad_v, Hv = w, g, ca.gradient(f, w), H
         else:
@@ -451,45 +454,46 @@ class RTISolver:
         lam_g0: Any = None,
     ) -> dict[str, Any]:
         tic = time.perf_counter()
-        n_w = self.n_w
-        src, pos_w, pos_g, o = self._src, self._pos_w, self._g_pos_g, self._offsets
+        o, n_w = self._offsets, self.n_w
         C, D, LX, LA = self._in
-        C[o[0] : o[1]] = 0.0 if x0 is None else np.asarray(x0, float).ravel()[src]
+        C[o[0] : o[1]] = 0.0 if x0 is None else self._to_v(np.asarray(x0, float).ravel())
         C[o[1] : o[2]] = 0.0 if p is None else np.asarray(p, float).ravel()
-        C[o[2] : o[4]] = 0.0  # the rows tying copies are equalities
-        C[o[2] : o[3]][pos_g] = -np.inf if lbg is None else np.asarray(lbg, float).ravel()
-        C[o[3] : o[4]][pos_g] = np.inf if ubg is None else np.asarray(ubg, float).ravel()
-        C[o[4] : o[5]] = -np.inf if lbx is None else np.broadcast_to(np.ravel(lbx), (n_w,))[src]
-        C[o[5] : o[6]] = np.inf if ubx is None else np.broadcast_to(np.ravel(ubx), (n_w,))[src]
-        copy = self._is_copy
-        C[o[4] : o[5]][copy], C[o[5] : o[6]][copy] = -np.inf, np.inf
+        self._to_a(C[o[2] : o[3]], -np.inf if lbg is None else np.asarray(lbg, float).ravel())
+        self._to_a(C[o[3] : o[4]], np.inf if ubg is None else np.asarray(ubg, float).ravel())
+        for k, bound, default in ((4, lbx, -np.inf), (5, ubx, np.inf)):
+            if bound is None:
+                C[o[k] : o[k + 1]] = default
+                continue
+            b = np.ravel(bound)
+            C[o[k] : o[k + 1]] = self._to_v(np.broadcast_to(b, (n_w,)) if b.size != n_w else b)
+            if self._has_copies:  # the copies are free (tied by their equality rows)
+                C[o[k] : o[k + 1]][self._is_copy] = default
         D[:] = 0.0
-        LX[:] = 0.0
-        LA[:] = 0.0
         scale = self.objective_scale
-        if lam_x0 is not None:
-            LX[pos_w] = np.asarray(lam_x0, float).ravel() * scale
-        if lam_g0 is not None:
-            LA[pos_g] = np.asarray(lam_g0, float).ravel() * scale
+        LX[:] = 0.0 if lam_x0 is None else self._to_v(np.asarray(lam_x0, float).ravel() * scale)
+        if self._has_copies:  # the copies' bound multipliers start at 0
+            LX[self._is_copy] = 0.0
+        self._to_a(LA, 0.0 if lam_g0 is None else np.asarray(lam_g0, float).ravel() * scale)
         D1, lx, la, viol1, f1, res = self._out
         success, status, n_iter, viol, worst = True, "", 0, np.inf, 0.0
         while n_iter < self.max_iterations:
             self._eval()
             n_iter += 1
-            worst = max(worst, float(res[0]))
-            if not (np.isfinite(res[0]) and res[0] <= self.qp_tol and np.all(np.isfinite(D1))):
+            kkt = float(res[0])
+            worst = max(worst, kkt)
+            if not (math.isfinite(kkt) and kkt <= self.qp_tol and np.isfinite(D1).all()):
                 success = False
-                status = f"QP not solved (KKT residual {res[0]:.3g})"
+                status = f"QP not solved (KKT residual {kkt:.3g})"
                 break
-            step = float(np.max(np.abs(D1 - D), initial=0.0))
+            step = float(np.abs(D1 - D).max()) if D.size else 0.0
             D[:], LX[:], LA[:] = D1, lx, la
             viol = float(viol1[0])
             if n_iter >= self.iterations and viol <= self.tol and step <= self.step_tol:
                 break
         v = C[o[0] : o[1]] + D
-        w = v[pos_w]
+        w = v if self._identity else v[self._pos_w]
         f = float(f1[0])
-        finite = bool(np.all(np.isfinite(v)) and np.isfinite(f) and np.isfinite(viol))
+        finite = bool(np.isfinite(v).all() and math.isfinite(f) and math.isfinite(viol))
         ok = success and finite and viol <= self.max_violation
         if success:
             status = (
@@ -505,7 +509,28 @@ class RTISolver:
             "qp_kkt_residual": worst,
             "t_wall_total": time.perf_counter() - tic,
         }
-        return {"x": w, "f": f, "lam_x": LX[pos_w] / scale, "lam_g": LA[pos_g] / scale}
+        if self._identity:
+            return {"x": w, "f": f, "lam_x": LX / scale, "lam_g": LA / scale}
+        return {
+            "x": w,
+            "f": f,
+            "lam_x": LX[self._pos_w] / scale,
+            "lam_g": LA[self._g_pos_g] / scale,
+        }
+
+    def _to_v(self, w: np.ndarray) -> np.ndarray:
+        """A vector of the NLP's variables in the QP's order (a copy takes its original's
+        value)."""
+        return w if self._identity else w[self._src]
+
+    def _to_a(self, out: np.ndarray, g: np.ndarray | float) -> None:
+        """Write a vector (or scalar) of the NLP's constraints into ``out``, in the QP's
+        row order; the rows tying copies get 0 (equalities)."""
+        if self._identity:
+            out[:] = g
+        else:
+            out[:] = 0.0
+            out[self._g_pos_g] = g
 
     def stats(self) -> dict[str, Any]:
         """What happened in the last call: success, iter_count, return_status, …"""
