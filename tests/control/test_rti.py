@@ -237,11 +237,43 @@ def test_bad_solver_names_and_options_raise_clear_errors():
         RTISolver(nlp, lay, max_violation=0.0)
     with pytest.raises(ValueError, match="needs the OCP layout"):
         RTISolver(nlp, None, qp_solver="hpipm")
+    for bad in (-1.0, np.inf, "10"):
+        with pytest.raises(ValueError, match="proximal_weight must be a finite number >= 0"):
+            RTISolver(nlp, lay, proximal_weight=bad)
     with pytest.raises(TypeError, match="SX NLP"):
         w = ca.MX.sym("w", 2)
         RTISolver(
             {"x": w, "p": ca.MX.sym("p", 0), "f": ca.sumsqr(w), "g": w[0]}, None, qp_solver="osqp"
         )
+
+
+def _cycling_problem() -> dict:
+    """min ½ (w_0² + (w_1 − 2)²) s.t. w_1 = sin(2 w_0): from (1, 0.5) full Gauss–Newton
+    steps cycle (the Hessian omits the constraint's curvature)."""
+    w = ca.SX.sym("w", 2)
+    f = 0.5 * (w[0] ** 2 + (w[1] - 2.0) ** 2)
+    return {"x": w, "p": ca.SX.sym("p", 0), "f": f, "g": w[1] - ca.sin(2.0 * w[0])}
+
+
+def test_the_proximal_retry_stops_gauss_newton_cycling():
+    """Full steps never get feasible; with the damped retry (one per call) the iterates
+    converge to IPOPT's local solution from the same start."""
+    nlp = _cycling_problem()
+    args = dict(x0=[1.0, 0.5], lbg=0.0, ubg=0.0)
+    opts = dict(max_iterations=40, tol=1e-10, step_tol=1e-10)
+    full = RTISolver(nlp, proximal_weight=0.0, **opts)
+    full(**args)
+    assert not full.stats()["success"]
+    assert full.stats()["return_status"].startswith("constraint violation")
+    assert full.stats()["proximal_retries"] == 0
+    damped = RTISolver(nlp, **opts)
+    assert damped.proximal_weight == 10.0 and damped.max_iterations == 40
+    sol = damped(**args)
+    st = damped.stats()
+    assert st["success"] and st["proximal_retries"] == 1
+    assert st["constraint_violation"] < 1e-9
+    ipopt = ca.nlpsol("ip", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0})
+    np.testing.assert_allclose(sol["x"], np.array(ipopt(**args)["x"]).ravel(), atol=1e-6)
 
 
 def test_solver_settings_validate_the_solver():

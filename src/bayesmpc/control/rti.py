@@ -12,7 +12,9 @@ Each SQP iteration solves, from the warm start ``w̄``, the quadratic program
     min_Δ  ½ Δᵀ H Δ + ∇f(w̄)ᵀ Δ
     s.t.   lbg − g(w̄) ≤ ∇g(w̄) Δ ≤ ubg − g(w̄),   lbx − w̄ ≤ Δ ≤ ubx − w̄
 
-with the Gauss–Newton Hessian ``H = ∇²f`` (no constraint curvature). The tracking cost
+with the Gauss–Newton Hessian ``H = ∇²f`` (no constraint curvature; a full step that
+makes the constraint violation worse is redone with a proximal term ``ρ I`` added to
+``H``, see ``proximal_weight``). The tracking cost
 of :class:`~bayesmpc.control.ocp.TrackingOCP` is quadratic, so ``H`` is constant and
 positive semi-definite: it is evaluated once, never convexified. The QP goes to a
 solver that CasADi ships (``ca.conic``): HPIPM (Riccati-based interior point on the
@@ -224,6 +226,14 @@ class RTISolver:
         Extra options of the QP plugin (merged into bayesmpc's quiet defaults).
     jit:
         Compile the QP-data and evaluation functions with the C compiler.
+    proximal_weight:
+        ρ of the damped retry (``0`` never retries): a full step that increases the
+        constraint violation above ``tol``, from the second iteration of a call on, is
+        discarded and
+        redone with the proximal term ``½ ρ ‖Δ‖²`` added to the QP (in the units of
+        the QP scaled to a unit Hessian), which shortens it; the call's remaining
+        iterations keep it. Without it the Gauss–Newton iterates can cycle between two
+        plans (the Hessian omits the constraints' curvature) until the call falls back.
     """
 
     def __init__(
@@ -233,7 +243,7 @@ class RTISolver:
         *,
         qp_solver: str = DEFAULT_QP_SOLVER,
         iterations: int = 1,
-        max_iterations: int = 3,
+        max_iterations: int = 6,
         tol: float = 1e-3,
         max_violation: float = 1e-2,
         qp_tol: float = 1e-6,
@@ -242,6 +252,7 @@ class RTISolver:
         qp_options: dict[str, Any] | None = None,
         jit: bool = False,
         name: str = "rti",
+        proximal_weight: float = 10.0,
     ) -> None:
         if qp_solver not in QP_SOLVERS:
             raise ValueError(
@@ -255,6 +266,10 @@ class RTISolver:
         for label, value in (*positive, ("step_tol", step_tol)):
             if not (isinstance(value, (int, float)) and value > 0):
                 raise ValueError(f"{label} must be > 0, got {value!r}")
+        if not (isinstance(proximal_weight, (int, float)) and 0 <= proximal_weight < np.inf):
+            raise ValueError(
+                f"proximal_weight must be a finite number >= 0, got {proximal_weight!r}"
+            )
         if qp_solver == "hpipm" and layout is None:
             raise ValueError("the hpipm QP solver needs the OCP layout (stage structure)")
         w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
@@ -264,6 +279,7 @@ class RTISolver:
         self.max_iterations = max_iterations
         self.tol, self.max_violation = float(tol), float(max_violation)
         self.qp_tol, self.step_tol = float(qp_tol), float(step_tol)
+        self.proximal_weight = float(proximal_weight)
         self.bound_limit = _BOUND_LIMIT.get(qp_solver) if bound_limit == "auto" else bound_limit
         self.n_w, self.n_g, self.n_p = w.numel(), g.numel(), p.numel()
         from bayesmpc.control.compile import maybe_jit
@@ -332,7 +348,8 @@ class RTISolver:
                         b = self.n_w + coupling[b]
                 Hv[int(pos[a]), int(pos[b])] = Hs.nz[nz]
         J = ca.jacobian(g_all, V)
-        self._qp_sp = {"h": Hv.sparsity(), "a": J.sparsity()}
+        # the Hessian's pattern includes the diagonal for the proximal term ρ I
+        self._qp_sp = {"h": Hv.sparsity() + ca.Sparsity.diag(n_v), "a": J.sparsity()}
         opts = {"print_time": False, "error_on_fail": False}
         quiet = _QUIET.get(qp_solver, {})
         opts.update({k: (dict(v) if isinstance(v, dict) else v) for k, v in quiet.items()})
@@ -393,7 +410,7 @@ class RTISolver:
         # stationarity, primal infeasibility and complementarity of (Δ, λ).
         dv, lx, la = ca.SX.sym("dv", n_v), ca.SX.sym("lx", n_v), ca.SX.sym("la", n_a)
         gr, Jm = ca.SX.sym("grad", n_v), ca.SX.sym("J", J.sparsity())
-        Hm = ca.SX.sym("H", Hv.sparsity())
+        Hm = ca.SX.sym("H", self._qp_sp["h"])
         bl, bu = ca.SX.sym("lba", n_a), ca.SX.sym("uba", n_a)
         xl, xu = ca.SX.sym("lbd", n_v), ca.SX.sym("ubd", n_v)
         Jdv = Jm @ dv
@@ -418,8 +435,10 @@ class RTISolver:
         # NumPy/DM conversion per call)
         Cm, Dm = ca.MX.sym("C", C.numel()), ca.MX.sym("D", n_v)
         LX, LA = ca.MX.sym("lam_x", n_v), ca.MX.sym("lam_a", n_a)
+        RHO = ca.MX.sym("rho")
         d = self._qp_data(Cm, Dm)
-        Hq = ca.MX(self._H) if self._H is not None else d[8]
+        Hq = (ca.MX(self._H) if self._H is not None else d[8]) + RHO * ca.MX.eye(n_v)
+        Hq = ca.project(Hq, self._qp_sp["h"])
         sol = self._qp(
             h=Hq, g=d[4], a=d[5], lba=d[0], uba=d[1], lbx=d[2], ubx=d[3], lam_x0=LX, lam_a0=LA
         )
@@ -428,11 +447,11 @@ class RTISolver:
         d1 = self._qp_data(Cm, D1)
         self._step = ca.Function(
             f"{name}_step",
-            [Cm, Dm, LX, LA],
+            [Cm, Dm, LX, LA, RHO],
             [D1, sol["lam_x"], sol["lam_a"], d1[6], d1[7], res],
         )
         self._buf, self._eval = self._step.buffer()
-        self._in = [np.zeros(C.numel()), np.zeros(n_v), np.zeros(n_v), np.zeros(n_a)]
+        self._in = [np.zeros(C.numel()), np.zeros(n_v), np.zeros(n_v), np.zeros(n_a), np.zeros(1)]
         self._out = [np.zeros(n_v), np.zeros(n_v), np.zeros(n_a), *(np.zeros(1) for _ in range(3))]
         for i, arr in enumerate(self._in):
             self._buf.set_arg(i, memoryview(arr))
@@ -455,7 +474,8 @@ class RTISolver:
     ) -> dict[str, Any]:
         tic = time.perf_counter()
         o, n_w = self._offsets, self.n_w
-        C, D, LX, LA = self._in
+        C, D, LX, LA, RHO = self._in
+        RHO[0] = 0.0
         C[o[0] : o[1]] = 0.0 if x0 is None else self._to_v(np.asarray(x0, float).ravel())
         C[o[1] : o[2]] = 0.0 if p is None else np.asarray(p, float).ravel()
         self._to_a(C[o[2] : o[3]], -np.inf if lbg is None else np.asarray(lbg, float).ravel())
@@ -475,7 +495,7 @@ class RTISolver:
             LX[self._is_copy] = 0.0
         self._to_a(LA, 0.0 if lam_g0 is None else np.asarray(lam_g0, float).ravel() * scale)
         D1, lx, la, viol1, f1, res = self._out
-        success, status, n_iter, viol, worst = True, "", 0, np.inf, 0.0
+        success, status, n_iter, viol, worst, retries = True, "", 0, np.inf, 0.0, 0
         while n_iter < self.max_iterations:
             self._eval()
             n_iter += 1
@@ -486,6 +506,11 @@ class RTISolver:
                 status = f"QP not solved (KKT residual {kkt:.3g})"
                 break
             step = float(np.abs(D1 - D).max()) if D.size else 0.0
+            worse = viol1[0] > max(viol, self.tol)  # above tol and above the last iterate's
+            if n_iter > 1 and worse and RHO[0] == 0.0 and self.proximal_weight > 0:
+                RHO[0] = self.proximal_weight  # the full step made it worse: retry, damped
+                retries += 1
+                continue
             D[:], LX[:], LA[:] = D1, lx, la
             viol = float(viol1[0])
             if n_iter >= self.iterations and viol <= self.tol and step <= self.step_tol:
@@ -507,6 +532,7 @@ class RTISolver:
             "return_status": status,
             "constraint_violation": viol,
             "qp_kkt_residual": worst,
+            "proximal_retries": retries,
             "t_wall_total": time.perf_counter() - tic,
         }
         if self._identity:

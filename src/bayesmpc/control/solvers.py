@@ -34,6 +34,7 @@ RTI_OPTIONS = (
     "qp_tol",
     "bound_limit",
     "qp_options",
+    "proximal_weight",
 )
 """Options of the ``rti`` solvers (see :class:`~bayesmpc.control.rti.RTISolver`)."""
 
