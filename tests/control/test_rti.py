@@ -237,6 +237,11 @@ def test_bad_solver_names_and_options_raise_clear_errors():
         RTISolver(nlp, lay, max_violation=0.0)
     with pytest.raises(ValueError, match="needs the OCP layout"):
         RTISolver(nlp, None, qp_solver="hpipm")
+    with pytest.raises(ValueError, match="unknown backup QP solver 'hpipm'"):
+        RTISolver(nlp, lay, backup_qp="hpipm")
+    with pytest.raises(ValueError, match="unknown backup QP solver 'gurobi'"):
+        RTISolver(nlp, lay, backup_qp="gurobi")
+    assert RTISolver(nlp, lay, qp_solver="piqp").backup_qp is None  # not itself
     for bad in (-1.0, np.inf, "10"):
         with pytest.raises(ValueError, match="proximal_weight must be a finite number >= 0"):
             RTISolver(nlp, lay, proximal_weight=bad)
@@ -289,8 +294,31 @@ def test_an_unsolved_qp_is_reported_as_a_failure(qp):
     """The KKT test catches a QP stopped early, whatever the plugin says."""
     _, nlp, lay, args = _problem(nonlinear=False)
     opts = {"hpipm": {"hpipm": {"iter_max": 1}}, "osqp": {"osqp": {"max_iter": 2, "polish": False}}}
-    rti = RTISolver(nlp, lay, qp_solver=qp, qp_options=opts[qp])
+    rti = RTISolver(nlp, lay, qp_solver=qp, qp_options=opts[qp], backup_qp=None)
     rti(**args)
     st = rti.stats()
     assert not st["success"]
     assert "QP not solved" in st["return_status"]
+    assert st["backup_qp_solves"] == 0
+    # the default backup (PIQP) re-solves the same QPs: the call succeeds, as IPOPT does
+    backed = RTISolver(nlp, lay, qp_solver=qp, qp_options=opts[qp])
+    assert backed.backup_qp == "piqp"
+    sol = backed(**args)
+    st = backed.stats()
+    assert st["success"] and st["backup_qp_solves"] >= 1
+    np.testing.assert_allclose(sol["x"], _oracle(nlp, args)["x"], atol=1e-6)
+
+
+def test_active_set_warm_start_drops_interior_point_residue():
+    """Multipliers below ACTIVE_MULTIPLIER (relative to the largest, absolute below 1)
+    reach an active-set plugin as 0; the others unchanged."""
+    from bayesmpc.control.rti import ACTIVE_MULTIPLIER, _active_part
+
+    lam = ca.MX.sym("lam", 4)
+    fn = ca.Function("f", [lam], [_active_part(lam)])
+    big = np.array([3e-6, -250.0, 1e-4, -2e-4])  # threshold 250e-6
+    np.testing.assert_array_equal(np.array(fn(big)).ravel(), [0.0, -250.0, 0.0, 0.0])
+    small = np.array([0.5 * ACTIVE_MULTIPLIER, -0.3, 2 * ACTIVE_MULTIPLIER, 0.0])
+    np.testing.assert_array_equal(
+        np.array(fn(small)).ravel(), [0.0, -0.3, 2 * ACTIVE_MULTIPLIER, 0.0]
+    )

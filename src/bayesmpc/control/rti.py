@@ -44,11 +44,15 @@ import numpy as np
 QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "piqp", "qpoases", "proxqp", "highs")
 """QP plugins the real-time iteration can use (all shipped with CasADi)."""
 
-DEFAULT_QP_SOLVER = "piqp"
-"""The fastest reliable QP plugin on the case study (benchmarks/results/rti.json): PIQP
-(sparse proximal interior point) took about half the CPU time of HPIPM through CasADi's
-interface, with no fallback; OSQP and DAQP fell back to IPOPT on 18 and 65 of 400 steps,
-qpOASES and qrqp were slower (see docs/architecture.md, "Real-time iteration")."""
+DEFAULT_QP_SOLVER = "qrqp"
+"""The real-time iteration's default QP plugin: qrqp (CasADi's active-set QP), warm-started
+from the last plan's active set, backed by :data:`DEFAULT_BACKUP_QP`. On the case study's
+QPs (131 variables) it takes about 0.2 ms where PIQP takes about 0.9 ms; alone it fails
+on a few QPs per loop, which the backup re-solves (README, ``rti_runs.json``)."""
+
+DEFAULT_BACKUP_QP = "piqp"
+"""The backup QP plugin of the RTI (``backup_qp="auto"``): PIQP, a sparse proximal
+interior point, the most reliable plugin on the case study (``rti.json``)."""
 
 _QUIET: dict[str, dict[str, Any]] = {
     # HPIPM's CasADi interface turns infinite bounds into finite ones (``inf``); 1e8
@@ -190,6 +194,46 @@ def stage_structure(layout, hessian_sparsity: ca.Sparsity) -> StageStructure:
     )
 
 
+ACTIVE_SET_SOLVERS = ("qrqp", "qpoases", "daqp")
+"""QP plugins that read the warm-start multipliers as a guess of the active set."""
+
+ACTIVE_MULTIPLIER = 1e-6
+"""Warm-start multipliers below this (relative to the largest, or absolute below 1) are
+set to 0 for an active-set plugin: an interior-point solution (the backup's, or the
+caller's from IPOPT) has every multiplier nonzero, which an active-set plugin reads as
+every constraint active (qrqp then took ~80 ms per QP instead of ~0.2 ms)."""
+
+
+def _active_part(lam: ca.MX) -> ca.MX:
+    """``lam`` with its entries below :data:`ACTIVE_MULTIPLIER` (relative) set to 0."""
+    small = ca.fabs(lam) <= ACTIVE_MULTIPLIER * ca.fmax(1.0, ca.mmax(ca.fabs(lam)))
+    return ca.if_else(small, 0.0, lam)
+
+
+def _conic(
+    name: str,
+    plugin: str,
+    sparsity: dict[str, ca.Sparsity],
+    options: dict[str, Any] | None,
+    structure: dict[str, Any],
+) -> ca.Function:
+    """CasADi QP solver ``plugin`` with bayesmpc's quiet defaults, ``options`` merged in
+    (nested dicts key by key) and HPIPM's ``structure`` (stage dimensions)."""
+    opts: dict[str, Any] = {"print_time": False, "error_on_fail": False}
+    quiet = _QUIET.get(plugin, {})
+    opts.update({k: (dict(v) if isinstance(v, dict) else v) for k, v in quiet.items()})
+    for k, v in (options or {}).items():
+        if isinstance(v, dict) and isinstance(opts.get(k), dict):
+            opts[k] = {**opts[k], **v}
+        else:
+            opts[k] = v
+    opts.update(structure)
+    try:
+        return ca.conic(name, plugin, sparsity, opts)
+    except RuntimeError as exc:
+        raise ValueError(f"QP solver {plugin!r} rejected the problem: {exc}") from exc
+
+
 class RTISolver:
     """Gauss–Newton SQP, one (or a few) iterations per call (see the module doc).
 
@@ -234,6 +278,12 @@ class RTISolver:
         the QP scaled to a unit Hessian), which shortens it; the call's remaining
         iterations keep it. Without it the Gauss–Newton iterates can cycle between two
         plans (the Hessian omits the constraints' curvature) until the call falls back.
+    backup_qp:
+        A second QP plugin (not ``hpipm``) that re-solves a QP whose solution fails the
+        KKT test before the call gives up: a fast active-set plugin (qrqp) backed by a
+        robust interior point (PIQP) costs one extra QP where a failure would cost an
+        IPOPT solve. ``"auto"``: :data:`DEFAULT_BACKUP_QP` (none if it is ``qp_solver``);
+        ``None``: no backup.
     """
 
     def __init__(
@@ -253,6 +303,7 @@ class RTISolver:
         jit: bool = False,
         name: str = "rti",
         proximal_weight: float = 10.0,
+        backup_qp: str | None = "auto",
     ) -> None:
         if qp_solver not in QP_SOLVERS:
             raise ValueError(
@@ -270,6 +321,13 @@ class RTISolver:
             raise ValueError(
                 f"proximal_weight must be a finite number >= 0, got {proximal_weight!r}"
             )
+        if backup_qp == "auto":
+            backup_qp = DEFAULT_BACKUP_QP
+        if backup_qp is not None and (backup_qp not in QP_SOLVERS or backup_qp == "hpipm"):
+            others = ", ".join(q for q in QP_SOLVERS if q != "hpipm")
+            raise ValueError(f"unknown backup QP solver {backup_qp!r}; expected one of {others}")
+        if backup_qp == qp_solver:
+            backup_qp = None
         if qp_solver == "hpipm" and layout is None:
             raise ValueError("the hpipm QP solver needs the OCP layout (stage structure)")
         w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
@@ -280,7 +338,11 @@ class RTISolver:
         self.tol, self.max_violation = float(tol), float(max_violation)
         self.qp_tol, self.step_tol = float(qp_tol), float(step_tol)
         self.proximal_weight = float(proximal_weight)
-        self.bound_limit = _BOUND_LIMIT.get(qp_solver) if bound_limit == "auto" else bound_limit
+        if bound_limit == "auto":
+            limits = [_BOUND_LIMIT[q] for q in (qp_solver, backup_qp) if q in _BOUND_LIMIT]
+            bound_limit = min(limits) if limits else None
+        self.bound_limit = bound_limit
+        self.backup_qp = backup_qp
         self.n_w, self.n_g, self.n_p = w.numel(), g.numel(), p.numel()
         from bayesmpc.control.compile import maybe_jit
 
@@ -350,21 +412,14 @@ class RTISolver:
         J = ca.jacobian(g_all, V)
         # the Hessian's pattern includes the diagonal for the proximal term ρ I
         self._qp_sp = {"h": Hv.sparsity() + ca.Sparsity.diag(n_v), "a": J.sparsity()}
-        opts = {"print_time": False, "error_on_fail": False}
-        quiet = _QUIET.get(qp_solver, {})
-        opts.update({k: (dict(v) if isinstance(v, dict) else v) for k, v in quiet.items()})
-        for k, v in (qp_options or {}).items():
-            if isinstance(v, dict) and isinstance(opts.get(k), dict):
-                opts[k] = {**opts[k], **v}
-            else:
-                opts[k] = v
-        if structured:
-            opts.update({"N": st.N, "nx": st.nx, "nu": st.nu, "ng": st.ng})
+        structure_opts = {"N": st.N, "nx": st.nx, "nu": st.nu, "ng": st.ng} if structured else {}
         self.structure = st
-        try:
-            self._qp = ca.conic(f"{name}_qp", qp_solver, self._qp_sp, opts)
-        except RuntimeError as exc:
-            raise ValueError(f"QP solver {qp_solver!r} rejected the problem: {exc}") from exc
+        self._qp = _conic(f"{name}_qp", qp_solver, self._qp_sp, qp_options, structure_opts)
+        self._qp_backup = (
+            None
+            if backup_qp is None
+            else _conic(f"{name}_qp_backup", backup_qp, self._qp_sp, None, {})
+        )
         P = ca.SX.sym("p", self.n_p) if reordered else p
         Hp = ca.substitute(Hv, p, P) if reordered else Hv
         if self.hessian_constant:
@@ -439,26 +494,50 @@ class RTISolver:
         d = self._qp_data(Cm, Dm)
         Hq = (ca.MX(self._H) if self._H is not None else d[8]) + RHO * ca.MX.eye(n_v)
         Hq = ca.project(Hq, self._qp_sp["h"])
-        sol = self._qp(
-            h=Hq, g=d[4], a=d[5], lba=d[0], uba=d[1], lbx=d[2], ubx=d[3], lam_x0=LX, lam_a0=LA
-        )
-        res = kkt(sol["x"], sol["lam_x"], sol["lam_a"], d[4], d[5], Hq, *d[:4])
-        D1 = Dm + sol["x"]
-        d1 = self._qp_data(Cm, D1)
-        self._step = ca.Function(
-            f"{name}_step",
-            [Cm, Dm, LX, LA, RHO],
-            [D1, sol["lam_x"], sol["lam_a"], d1[6], d1[7], res],
-        )
-        self._buf, self._eval = self._step.buffer()
+
+        def iteration(qp: ca.Function, plugin: str, label: str) -> ca.Function:
+            lam_x0, lam_a0 = LX, LA
+            if plugin in ACTIVE_SET_SOLVERS:  # warm start: the active set, not IP residue
+                lam_x0, lam_a0 = _active_part(LX), _active_part(LA)
+            sol = qp(
+                h=Hq,
+                g=d[4],
+                a=d[5],
+                lba=d[0],
+                uba=d[1],
+                lbx=d[2],
+                ubx=d[3],
+                lam_x0=lam_x0,
+                lam_a0=lam_a0,
+            )
+            res = kkt(sol["x"], sol["lam_x"], sol["lam_a"], d[4], d[5], Hq, *d[:4])
+            D1 = Dm + sol["x"]
+            d1 = self._qp_data(Cm, D1)
+            return ca.Function(
+                label,
+                [Cm, Dm, LX, LA, RHO],
+                [D1, sol["lam_x"], sol["lam_a"], d1[6], d1[7], res],
+            )
+
         self._in = [np.zeros(C.numel()), np.zeros(n_v), np.zeros(n_v), np.zeros(n_a), np.zeros(1)]
         self._out = [np.zeros(n_v), np.zeros(n_v), np.zeros(n_a), *(np.zeros(1) for _ in range(3))]
-        for i, arr in enumerate(self._in):
-            self._buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate(self._out):
-            self._buf.set_res(i, memoryview(arr))
+        self._step = iteration(self._qp, qp_solver, f"{name}_step")
+        self._buf, self._eval = self._bind(self._step)
+        self._step_backup = self._buf_backup = self._eval_backup = None
+        if self._qp_backup is not None:
+            self._step_backup = iteration(self._qp_backup, backup_qp, f"{name}_step_backup")
+            self._buf_backup, self._eval_backup = self._bind(self._step_backup)
         self._n_v, self._n_a = n_v, n_a
         self._stats: dict[str, Any] = {}
+
+    def _bind(self, fn: ca.Function) -> tuple[Any, Any]:
+        """``fn``'s buffer on the shared input and output arrays, and its evaluation."""
+        buf, evaluate = fn.buffer()
+        for i, arr in enumerate(self._in):
+            buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(self._out):
+            buf.set_res(i, memoryview(arr))
+        return buf, evaluate
 
     # -- solving ----------------------------------------------------------------------
     def __call__(
@@ -495,13 +574,18 @@ class RTISolver:
             LX[self._is_copy] = 0.0
         self._to_a(LA, 0.0 if lam_g0 is None else np.asarray(lam_g0, float).ravel() * scale)
         D1, lx, la, viol1, f1, res = self._out
-        success, status, n_iter, viol, worst, retries = True, "", 0, np.inf, 0.0, 0
+        success, status, n_iter, viol, worst = True, "", 0, np.inf, 0.0
+        retries = backups = 0
         while n_iter < self.max_iterations:
             self._eval()
             n_iter += 1
             kkt = float(res[0])
+            if self._eval_backup is not None and not self._qp_solved(kkt, D1):
+                self._eval_backup()  # the same QP, by the backup plugin
+                backups += 1
+                kkt = float(res[0])
             worst = max(worst, kkt)
-            if not (math.isfinite(kkt) and kkt <= self.qp_tol and np.isfinite(D1).all()):
+            if not self._qp_solved(kkt, D1):
                 success = False
                 status = f"QP not solved (KKT residual {kkt:.3g})"
                 break
@@ -533,6 +617,7 @@ class RTISolver:
             "constraint_violation": viol,
             "qp_kkt_residual": worst,
             "proximal_retries": retries,
+            "backup_qp_solves": backups,
             "t_wall_total": time.perf_counter() - tic,
         }
         if self._identity:
@@ -543,6 +628,10 @@ class RTISolver:
             "lam_x": LX[self._pos_w] / scale,
             "lam_g": LA[self._g_pos_g] / scale,
         }
+
+    def _qp_solved(self, kkt: float, step: np.ndarray) -> bool:
+        """Whether a QP's solution passes the KKT test (and its step is finite)."""
+        return math.isfinite(kkt) and kkt <= self.qp_tol and bool(np.isfinite(step).all())
 
     def _to_v(self, w: np.ndarray) -> np.ndarray:
         """A vector of the NLP's variables in the QP's order (a copy takes its original's

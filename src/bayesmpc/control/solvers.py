@@ -12,8 +12,9 @@ SOLVERS = ("ipopt", "rti", *(f"rti-{q}" for q in QP_SOLVERS))
 """Solvers offered. ``ipopt``: the NLP solved to convergence (interior point, warm-started
 primal and dual variables). ``rti``: the real-time iteration of
 ``bayesmpc.control.rti`` (one Gauss–Newton SQP step per call) with its default QP
-solver, ``rti-<qp>`` with QP solver ``<qp>``; a failed or poor RTI step is re-solved
-by IPOPT (built on first need; ``FallbackSolver`` of this module). fatrop (structure
+solver (qrqp, each QP it fails re-solved by PIQP), ``rti-<qp>`` with QP solver ``<qp>``
+(backed by PIQP too, unless it is PIQP); a failed or poor RTI step is re-solved by
+IPOPT (built on first need; ``FallbackSolver`` of this module). fatrop (structure
 detection) raised inside the solver on this transcription, and CasADi's sqpmethod with
 qrqp or OSQP did not converge within 100 iterations, so they are not offered.
 
@@ -35,6 +36,7 @@ RTI_OPTIONS = (
     "bound_limit",
     "qp_options",
     "proximal_weight",
+    "backup_qp",
 )
 """Options of the ``rti`` solvers (see :class:`~bayesmpc.control.rti.RTISolver`)."""
 
