@@ -1,7 +1,7 @@
 """Time per QP of every available QP solver, on the QPs of one real closed loop.
 
 Runs one closed loop of ``--controller`` (default ``smpc-gp``, the case study's MPC:
-real-time iteration with PIQP) and captures the real-time iteration's input buffer and
+real-time iteration with its default QP) and captures the real-time iteration's input buffer and
 call arguments at every step. Every ``--every``-th call (from the second on) is the
 sample; each is rebuilt as the first QP of its RTI step (at ``D = 0``, cold start, as
 the RTI solves it) and solved by:

@@ -240,7 +240,7 @@ class Regressor(abc.ABC):
 
     def _predict_with_gradient(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Generic :meth:`predict_with_gradient`: :meth:`to_casadi_with_gradient`, mapped
-        (the maps of the last :data:`GRADIENT_MAPS_KEPT` input counts are kept)."""
+        (the maps of the last ``GRADIENT_MAPS_KEPT`` input counts are kept)."""
         maps = self._casadi_cache.setdefault("gradient_maps", {})
         n = X.shape[0]
         if n not in maps:
