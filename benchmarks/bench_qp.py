@@ -391,6 +391,7 @@ def bench_whole_calls(
         "qp_tol": primary.qp_tol,
         "step_tol": primary.step_tol,
         "jit": jit,
+        "backup_qp": None,  # each plugin alone
     }
     for plugin in ("hpipm", "piqp"):
         if not ca.has_conic(plugin):
@@ -726,11 +727,12 @@ def bench_all(
     daqp, daqp_why = _optional("daqp")
     primary: RTISolver = controller._solver.primary
     nlp, layout = transcribe(controller.ocp)
-    own = {primary.qp_solver: primary}
+    # each plugin's own RTISolver alone (no backup QP, so its own bound clipping)
+    own = {} if primary.backup_qp is not None else {primary.qp_solver: primary}
 
     def solver_of(plugin: str) -> RTISolver:
         if plugin not in own:
-            own[plugin] = RTISolver(nlp, layout, qp_solver=plugin)
+            own[plugin] = RTISolver(nlp, layout, qp_solver=plugin, backup_qp=None)
         return own[plugin]
 
     sample = [calls[i] for i in idx]
