@@ -217,7 +217,7 @@ def rti_suite(
                 f"{row['cost_ratio_vs_ipopt_max'] or float('nan'):.5f}) build {build_s:4.1f} s",
                 flush=True,
             )
-            if profile and (solver in ("ipopt", "rti") or solver == solvers[1]) and runs == 1:
+            if profile and (solver in ("ipopt", "rti") or solver in solvers[1:2]) and runs == 1:
                 profiles[f"{name}/{solver}"] = _profile_step(
                     build_controller(name, models, wwtp, mpc, cl), name, wwtp, cl
                 )

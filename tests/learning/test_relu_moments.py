@@ -10,7 +10,10 @@ import pytest
 from scipy.special import ndtr
 
 from bayesmpc.learning.relu_moments import (
+    CF_DEPTH,
     SWITCH,
+    SYMBOLIC_CF_DEPTH,
+    _cf_ratios,
     relu_moment_derivatives_sym,
     relu_moments,
     relu_moments_sym,
@@ -194,3 +197,23 @@ def test_closed_form_derivatives_equal_differentiating_the_moments():
         np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-12 * float(np.max(scale)))
     for mx in (-1e8, -40.0, 0.0, 40.0, 1e8):
         assert np.all(np.isfinite(np.array(closed(mx, 1.0)))), mx
+
+
+@pytest.mark.parametrize("depth", [CF_DEPTH, SYMBOLIC_CF_DEPTH])
+def test_continued_fraction_as_ratio_equals_dividing_at_every_step(depth):
+    """The ratio form (two divisions) against the fraction divided step by step, from
+    u = SWITCH to the clamp 1e6 (where the ratio's terms are largest), and its
+    asymptotes A ~ 1/u², B ~ 2/u³."""
+    u = np.concatenate([np.linspace(SWITCH, 60.0, 500), np.geomspace(60.0, 1e6, 200)])
+    n = depth + 1
+    rho = 2.0 * n / (u + np.sqrt(u * u + 4.0 * n))
+    for k in range(depth, 1, -1):
+        rho = k / (u + rho)
+    rho1 = 1.0 / (u + rho)
+    want_A = rho1 / (u + rho1)
+    A, B = _cf_ratios(u, depth)
+    assert np.all(np.isfinite(A)) and np.all(np.isfinite(B))
+    np.testing.assert_allclose(A, want_A, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(B, want_A * rho, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(A[-1] * 1e12, 1.0, rtol=1e-10)
+    np.testing.assert_allclose(B[-1] * 1e18, 2.0, rtol=1e-10)

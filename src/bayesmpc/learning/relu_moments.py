@@ -53,21 +53,25 @@ _SQRT_2PI = math.sqrt(2.0 * math.pi)
 _SQRT_HALF_PI = math.sqrt(0.5 * math.pi)
 
 
-def _cf_tail(u, depth: int = CF_DEPTH):
-    """Fixed point of ``rho = (depth + 1) / (u + rho)``, written without cancellation."""
-    n = depth + 1
-    return 2.0 * n / (u + (u * u + 4.0 * n) ** 0.5)
-
-
 def _cf_ratios(u, depth: int = CF_DEPTH):
-    """``(R, A, B)`` from the continued fraction of ``depth``; NumPy arrays and CasADi."""
-    rho = _cf_tail(u, depth)
-    for n in range(depth, 1, -1):
-        rho = n / (u + rho)
-    rho1 = 1.0 / (u + rho)
-    R = 1.0 / (u + rho1)
-    A = R * rho1
-    return R, A, A * rho
+    """``(A, B)`` from the continued fraction of ``depth``; NumPy arrays and CasADi.
+
+    Each backward step ``rho_n = n / (u + rho_{n+1})`` is carried as a ratio
+    ``rho = N / D`` of positive numbers, ``N' = n D`` and ``D' = u D + N``, starting from
+    the fixed point of ``rho = (depth + 1) / (u + rho)`` written without cancellation:
+    the same value as dividing at every step, with two divisions in all instead of one
+    per step (a chain of divisions is what a compiled expression of the moments waits
+    on). Every operation adds or multiplies positive numbers, so rounding stays at a
+    few ulp per step; ``D`` grows like ``u**depth``, below 1e260 for ``u <= 1e6`` and
+    ``depth <= 40``.
+    """
+    n = depth + 1
+    N, D = 2.0 * n, u + (u * u + 4.0 * n) ** 0.5  # rho_{depth+1} = N / D
+    for k in range(depth, 1, -1):
+        N, D = k * D, u * D + N
+    # rho_2 = N / D, rho_1 = 1 / (u + rho_2), R = 1 / (u + rho_1); A = R rho_1, B = A rho_2
+    den = u * (u * D + N) + D
+    return D / den, N / den
 
 
 def _combine(m, s, v, t, pos, phi, A, B, where):
@@ -99,7 +103,7 @@ def relu_moments(mean: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndar
     R_lo = _SQRT_HALF_PI * erfcx(u_lo / _SQRT2)
     A_lo = 1.0 - u_lo * R_lo
     B_lo = R_lo - u_lo * A_lo
-    _, A_hi, B_hi = _cf_ratios(np.clip(u, SWITCH, _U_MAX))
+    A_hi, B_hi = _cf_ratios(np.clip(u, SWITCH, _U_MAX))
     A = np.where(small, A_lo, A_hi)
     B = np.where(small, B_lo, B_hi)
     return _combine(m, s, v, t, t > 0, phi, A, B, np.where)
@@ -122,7 +126,7 @@ def relu_moments_sym(mean: ca.SX | ca.MX, var: ca.SX | ca.MX) -> tuple[ca.SX, ca
     R_lo = 0.5 * (1.0 - ca.erf(u_lo / _SQRT2)) * _SQRT_2PI * ca.exp(0.5 * u_lo * u_lo)
     A_lo = 1.0 - u_lo * R_lo
     B_lo = R_lo - u_lo * A_lo
-    _, A_hi, B_hi = _cf_ratios(ca.fmin(ca.if_else(small, SWITCH, u), _U_MAX), SYMBOLIC_CF_DEPTH)
+    A_hi, B_hi = _cf_ratios(ca.fmin(ca.if_else(small, SWITCH, u), _U_MAX), SYMBOLIC_CF_DEPTH)
     A = ca.if_else(small, A_lo, A_hi)
     B = ca.if_else(small, B_lo, B_hi)
     return _combine(mean, s, var, t, pos, phi, A, B, ca.if_else)
