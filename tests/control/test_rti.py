@@ -245,6 +245,9 @@ def test_bad_solver_names_and_options_raise_clear_errors():
     for bad in (-1.0, np.inf, "10"):
         with pytest.raises(ValueError, match="proximal_weight must be a finite number >= 0"):
             RTISolver(nlp, lay, proximal_weight=bad)
+    for bad in (-1, 2.0, True):
+        with pytest.raises(ValueError, match="damped_calls must be an integer >= 0"):
+            RTISolver(nlp, lay, damped_calls=bad)
     with pytest.raises(TypeError, match="SX NLP"):
         w = ca.MX.sym("w", 2)
         RTISolver(
@@ -279,6 +282,58 @@ def test_the_proximal_retry_stops_gauss_newton_cycling():
     assert st["constraint_violation"] < 1e-9
     ipopt = ca.nlpsol("ip", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0})
     np.testing.assert_allclose(sol["x"], np.array(ipopt(**args)["x"]).ravel(), atol=1e-6)
+
+
+def test_a_retry_makes_the_next_calls_start_damped_until_reset():
+    """After a call with a damped retry, the next ``damped_calls`` calls start with the
+    proximal term; such a call converges from the cycling start without a retry, and
+    ``reset`` (a new closed loop) forgets the memory."""
+    nlp = _cycling_problem()
+    args = dict(x0=[1.0, 0.5], lbg=0.0, ubg=0.0)
+    rti = RTISolver(nlp, max_iterations=40, tol=1e-10, step_tol=1e-10, damped_calls=2)
+    rti(**args)
+    assert rti.stats()["proximal_retries"] == 1 and not rti.stats()["damped_start"]
+    for _ in range(2):
+        rti(**args)
+        st = rti.stats()
+        assert st["damped_start"] and st["proximal_retries"] == 0
+        assert st["success"] and st["constraint_violation"] < 1e-9
+    rti(**args)  # the memory is spent: undamped, retried again
+    assert not rti.stats()["damped_start"] and rti.stats()["proximal_retries"] == 1
+    rti.reset()
+    rti(**args)
+    assert not rti.stats()["damped_start"]
+    never = RTISolver(nlp, max_iterations=40, tol=1e-10, step_tol=1e-10, damped_calls=0)
+    for _ in range(2):
+        never(**args)
+        assert not never.stats()["damped_start"] and never.stats()["proximal_retries"] == 1
+
+
+def test_mpc_reset_resets_the_rti_damping_memory():
+    """A new closed loop (``MPC.reset``) starts undamped whatever the last one did, so
+    that a realization's result does not depend on the loops run before it."""
+    mpc = MPC(_ocp(nonlinear=True), 0.1, np.array([-1.0, 0.0]), np.array([0.0]), solver="rti")
+    rti = mpc._solver.primary
+    rti._damped_calls_left = 5  # as after a retry
+    mpc.reset()
+    assert rti._damped_calls_left == 0
+    mpc.make_step(np.array([2.0, -0.5]), np.array([1.0]))
+    assert not rti.stats()["damped_start"]
+
+
+def test_qrqp_backed_by_a_plugin_is_capped_and_the_cap_can_be_overridden():
+    """qrqp's iteration limit drops to QRQP_BACKED_MAX_ITER when a backup re-solves its
+    failures; a caller's max_iter wins; alone, qrqp keeps its own limit."""
+    from bayesmpc.control.rti import QRQP_BACKED_MAX_ITER
+
+    _, nlp, lay, args = _problem(nonlinear=False)
+    assert RTISolver(nlp, lay).qp_options["max_iter"] == QRQP_BACKED_MAX_ITER
+    assert "max_iter" not in RTISolver(nlp, lay, backup_qp=None).qp_options
+    one = RTISolver(nlp, lay, qp_options={"max_iter": 1})
+    assert one.qp_options["max_iter"] == 1
+    sol = one(**args)  # one active-set iteration is too few: PIQP re-solves
+    assert one.stats()["success"] and one.stats()["backup_qp_solves"] >= 1
+    np.testing.assert_allclose(sol["x"], _oracle(nlp, args)["x"], atol=1e-6)
 
 
 def test_solver_settings_validate_the_solver():

@@ -294,6 +294,9 @@ class MPC:
         self._plan_u: np.ndarray | None = None
         if self.disturbance is not None:
             self.disturbance.reset()
+        solver_reset = getattr(self._solver, "reset", None)  # IPOPT has none
+        if solver_reset is not None:
+            solver_reset()
 
     def _static_variable_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lay, ocp = self.layout, self.ocp

@@ -14,9 +14,10 @@ Each SQP iteration solves, from the warm start ``w̄``, the quadratic program
 
 with the Gauss–Newton Hessian ``H = ∇²f`` (no constraint curvature; a full step that
 makes the constraint violation worse is redone with a proximal term ``ρ I`` added to
-``H``, see ``proximal_weight``). The tracking cost
-of :class:`~bayesmpc.control.ocp.TrackingOCP` is quadratic, so ``H`` is constant and
-positive semi-definite: it is evaluated once, never convexified. The QP goes to a
+``H``, and the next calls start with it, see ``proximal_weight`` and
+``damped_calls``). The tracking cost of :class:`~bayesmpc.control.ocp.TrackingOCP` is
+quadratic, so ``H`` is constant and positive semi-definite: it is evaluated once,
+never convexified. The QP goes to a
 solver that CasADi ships (``ca.conic``): HPIPM (Riccati-based interior point on the
 stage-wise structure), or a general sparse/dense solver (qrqp, OSQP, DAQP, PIQP,
 qpOASES, ProxQP, HiGHS).
@@ -49,6 +50,13 @@ DEFAULT_QP_SOLVER = "qrqp"
 from the last plan's active set, backed by :data:`DEFAULT_BACKUP_QP`. On the case study's
 QPs (131 variables) it takes about 0.2 ms where PIQP takes about 0.9 ms; alone it fails
 on a few QPs per loop, which the backup re-solves (README, ``rti_runs.json``)."""
+
+QRQP_BACKED_MAX_ITER = 50
+"""qrqp's active-set iteration limit when a backup plugin re-solves its failures (its own
+default is 1000). An iteration costs about 0.05–0.1 ms on the case study's QPs, so a QP
+that needs more than this (up to 34 ms seen, against PIQP's ~1 ms) is cheaper to
+hand to the backup: the limit bounds the time of a QP, which the step's worst case
+depends on. A ``max_iter`` in ``qp_options`` overrides it."""
 
 DEFAULT_BACKUP_QP = "piqp"
 """The backup QP plugin of the RTI (``backup_qp="auto"``): PIQP, a sparse proximal
@@ -278,6 +286,11 @@ class RTISolver:
         the QP scaled to a unit Hessian), which shortens it; the call's remaining
         iterations keep it. Without it the Gauss–Newton iterates can cycle between two
         plans (the Hessian omits the constraints' curvature) until the call falls back.
+    damped_calls:
+        After a call that needed a damped retry, this many following calls start with
+        the proximal term on (``0``: never): the plans of a hard transient (soft
+        constraints active, strongly nonlinear) stay hard for several steps, and each
+        would otherwise spend its first iterations cycling before the retry.
     backup_qp:
         A second QP plugin (not ``hpipm``) that re-solves a QP whose solution fails the
         KKT test before the call gives up: a fast active-set plugin (qrqp) backed by a
@@ -303,15 +316,20 @@ class RTISolver:
         jit: bool = False,
         name: str = "rti",
         proximal_weight: float = 10.0,
+        damped_calls: int = 10,
         backup_qp: str | None = "auto",
     ) -> None:
         if qp_solver not in QP_SOLVERS:
             raise ValueError(
                 f"unknown QP solver {qp_solver!r}; expected one of {', '.join(QP_SOLVERS)}"
             )
-        for label, value in (("iterations", iterations), ("max_iterations", max_iterations)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{label} must be an integer >= 1, got {value!r}")
+        for label, value, low in (
+            ("iterations", iterations, 1),
+            ("max_iterations", max_iterations, 1),
+            ("damped_calls", damped_calls, 0),
+        ):
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{label} must be an integer >= {low}, got {value!r}")
         max_iterations = max(max_iterations, iterations)
         positive = (("tol", tol), ("max_violation", max_violation), ("qp_tol", qp_tol))
         for label, value in (*positive, ("step_tol", step_tol)):
@@ -338,6 +356,8 @@ class RTISolver:
         self.tol, self.max_violation = float(tol), float(max_violation)
         self.qp_tol, self.step_tol = float(qp_tol), float(step_tol)
         self.proximal_weight = float(proximal_weight)
+        self.damped_calls = damped_calls
+        self._damped_calls_left = 0  # calls that still start damped
         if bound_limit == "auto":
             limits = [_BOUND_LIMIT[q] for q in (qp_solver, backup_qp) if q in _BOUND_LIMIT]
             bound_limit = min(limits) if limits else None
@@ -414,6 +434,9 @@ class RTISolver:
         self._qp_sp = {"h": Hv.sparsity() + ca.Sparsity.diag(n_v), "a": J.sparsity()}
         structure_opts = {"N": st.N, "nx": st.nx, "nu": st.nu, "ng": st.ng} if structured else {}
         self.structure = st
+        if qp_solver == "qrqp" and backup_qp is not None:
+            qp_options = {"max_iter": QRQP_BACKED_MAX_ITER, **(qp_options or {})}
+        self.qp_options = dict(qp_options or {})  # the caller's, with the defaults above
         self._qp = _conic(f"{name}_qp", qp_solver, self._qp_sp, qp_options, structure_opts)
         self._qp_backup = (
             None
@@ -554,7 +577,9 @@ class RTISolver:
         tic = time.perf_counter()
         o, n_w = self._offsets, self.n_w
         C, D, LX, LA, RHO = self._in
-        RHO[0] = 0.0
+        damped_start = self._damped_calls_left > 0 and self.proximal_weight > 0
+        RHO[0] = self.proximal_weight if damped_start else 0.0
+        self._damped_calls_left = max(0, self._damped_calls_left - 1)
         C[o[0] : o[1]] = 0.0 if x0 is None else self._to_v(np.asarray(x0, float).ravel())
         C[o[1] : o[2]] = 0.0 if p is None else np.asarray(p, float).ravel()
         self._to_a(C[o[2] : o[3]], -np.inf if lbg is None else np.asarray(lbg, float).ravel())
@@ -594,6 +619,7 @@ class RTISolver:
             if n_iter > 1 and worse and RHO[0] == 0.0 and self.proximal_weight > 0:
                 RHO[0] = self.proximal_weight  # the full step made it worse: retry, damped
                 retries += 1
+                self._damped_calls_left = self.damped_calls
                 continue
             D[:], LX[:], LA[:] = D1, lx, la
             viol = float(viol1[0])
@@ -617,6 +643,7 @@ class RTISolver:
             "constraint_violation": viol,
             "qp_kkt_residual": worst,
             "proximal_retries": retries,
+            "damped_start": damped_start,
             "backup_qp_solves": backups,
             "t_wall_total": time.perf_counter() - tic,
         }
@@ -628,6 +655,11 @@ class RTISolver:
             "lam_x": LX[self._pos_w] / scale,
             "lam_g": LA[self._g_pos_g] / scale,
         }
+
+    def reset(self) -> None:
+        """Forget the damping memory (``damped_calls``): the next call starts undamped,
+        as the first call of a new closed loop should."""
+        self._damped_calls_left = 0
 
     def _qp_solved(self, kkt: float, step: np.ndarray) -> bool:
         """Whether a QP's solution passes the KKT test (and its step is finite)."""

@@ -36,6 +36,7 @@ RTI_OPTIONS = (
     "bound_limit",
     "qp_options",
     "proximal_weight",
+    "damped_calls",
     "backup_qp",
 )
 """Options of the ``rti`` solvers (see :class:`~bayesmpc.control.rti.RTISolver`)."""
@@ -100,6 +101,10 @@ class FallbackSolver:
     def fallback_built(self) -> bool:
         """Whether IPOPT has been built (it is, on the first failed primary step)."""
         return self._fallback is not None
+
+    def reset(self) -> None:
+        """Forget what the primary carries from call to call (see ``RTISolver.reset``)."""
+        self.primary.reset()
 
     def __call__(self, **args: Any) -> dict[str, Any]:
         sol = self.primary(**args)
