@@ -14,9 +14,9 @@ from bayesmpc.learning.relu_moments import (
     SWITCH,
     SYMBOLIC_CF_DEPTH,
     _cf_ratios,
-    relu_moment_derivatives_sym,
     relu_moments,
     relu_moments_sym,
+    relu_moments_with_derivatives_sym,
 )
 
 T_GRID = [-40, -30, -20, -10, -5, -3.5, -3, -2.5, -2, -1, -0.5, 0, 0.5, 1, 2, 3, 5, 10, 20, 40]
@@ -186,7 +186,7 @@ def test_closed_form_derivatives_equal_differentiating_the_moments():
     m, v = ca.SX.sym("m"), ca.SX.sym("v")
     mean, var = relu_moments_sym(m, v)
     ad = ca.Function("ad", [m, v], [ca.jacobian(ca.vertcat(mean, var), ca.vertcat(m, v))])
-    closed = ca.Function("cf", [m, v], [ca.vertcat(*relu_moment_derivatives_sym(m, v, mean))])
+    closed = ca.Function("cf", [m, v], [ca.vertcat(*relu_moments_with_derivatives_sym(m, v)[2:])])
     t = np.concatenate([np.linspace(-38, 38, 761), [0.0, SWITCH, -SWITCH]])
     for s in (1e-3, 1.3, 30.0):
         mv, vv = t * s, np.full_like(t, s * s)
@@ -211,8 +211,9 @@ def test_continued_fraction_as_ratio_equals_dividing_at_every_step(depth):
         rho = k / (u + rho)
     rho1 = 1.0 / (u + rho)
     want_A = rho1 / (u + rho1)
-    A, B = _cf_ratios(u, depth)
+    R, A, B = _cf_ratios(u, depth)
     assert np.all(np.isfinite(A)) and np.all(np.isfinite(B))
+    np.testing.assert_allclose(R, 1.0 / (u + rho1), rtol=1e-14, atol=0)
     np.testing.assert_allclose(A, want_A, rtol=1e-14, atol=0)
     np.testing.assert_allclose(B, want_A * rho, rtol=1e-14, atol=0)
     np.testing.assert_allclose(A[-1] * 1e12, 1.0, rtol=1e-10)

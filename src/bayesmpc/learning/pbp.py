@@ -66,9 +66,9 @@ import numpy as np
 
 from bayesmpc.learning.base import Regressor
 from bayesmpc.learning.relu_moments import (
-    relu_moment_derivatives_sym,
     relu_moments,
     relu_moments_sym,
+    relu_moments_with_derivatives_sym,
 )
 from bayesmpc.learning.scaling import Standardizer
 from bayesmpc.validation import check_bool, check_int, check_positive
@@ -162,7 +162,7 @@ def forward_sym(m: Any, v: Any, x: Any, layout: Layout) -> tuple[Any, Any]:
 def forward_sym_with_gradient(m: Any, v: Any, x: ca.SX, layout: Layout) -> tuple[Any, Any, Any]:
     """:func:`forward_sym` and the gradient (d, 1) of the output mean with respect to
     ``x``, propagated forward with the moments by their closed-form derivatives
-    (:func:`~bayesmpc.learning.relu_moments.relu_moment_derivatives_sym`): the mean of a
+    (:func:`~bayesmpc.learning.relu_moments.relu_moments_with_derivatives_sym`): the mean of a
     layer depends on the means and variances of the one before."""
     mean, var, grad = _forward_sym(m, v, x, layout, gradient=True)
     return mean, var, grad
@@ -196,9 +196,10 @@ def _forward_sym(m: Any, v: Any, x: Any, layout: Layout, gradient: bool) -> tupl
             dva = dva / (n_in + 1)
         if layer == last:
             return ma, va, (dma.T if dzm is not None else None)
-        zm, zv = relu_moments_sym(ma, va)
-        if dzm is not None:
-            dE_dm, dE_dv, dV_dm, dV_dv = relu_moment_derivatives_sym(ma, va, zm)
+        if dzm is None:
+            zm, zv = relu_moments_sym(ma, va)
+        else:
+            zm, zv, dE_dm, dE_dv, dV_dm, dV_dv = relu_moments_with_derivatives_sym(ma, va)
             dzm = ca.repmat(dE_dm, 1, d) * dma + ca.repmat(dE_dv, 1, d) * dva
             dzv = ca.repmat(dV_dm, 1, d) * dma + ca.repmat(dV_dv, 1, d) * dva
     raise AssertionError("unreachable")

@@ -54,7 +54,7 @@ _SQRT_HALF_PI = math.sqrt(0.5 * math.pi)
 
 
 def _cf_ratios(u, depth: int = CF_DEPTH):
-    """``(A, B)`` from the continued fraction of ``depth``; NumPy arrays and CasADi.
+    """``(R, A, B)`` from the continued fraction of ``depth``; NumPy arrays and CasADi.
 
     Each backward step ``rho_n = n / (u + rho_{n+1})`` is carried as a ratio
     ``rho = N / D`` of positive numbers, ``N' = n D`` and ``D' = u D + N``, starting from
@@ -71,13 +71,11 @@ def _cf_ratios(u, depth: int = CF_DEPTH):
         N, D = k * D, u * D + N
     # rho_2 = N / D, rho_1 = 1 / (u + rho_2), R = 1 / (u + rho_1); A = R rho_1, B = A rho_2
     den = u * (u * D + N) + D
-    return D / den, N / den
+    return (u * D + N) / den, D / den, N / den
 
 
-def _combine(m, s, v, t, pos, phi, A, B, where):
-    """Mean and variance from the tail functions; ``where`` is np.where or ca.if_else."""
-    P = phi * A
-    S = phi * B
+def _combine(m, s, v, t, pos, P, S, where):
+    """Mean and variance from the tail moments; ``where`` is np.where or ca.if_else."""
     mean = where(pos, m, 0.0) + s * P
     var = v * where(pos, 1.0 - S - 2.0 * t * P - P * P, S - P * P)
     return mean, var
@@ -103,17 +101,35 @@ def relu_moments(mean: np.ndarray, var: np.ndarray) -> tuple[np.ndarray, np.ndar
     R_lo = _SQRT_HALF_PI * erfcx(u_lo / _SQRT2)
     A_lo = 1.0 - u_lo * R_lo
     B_lo = R_lo - u_lo * A_lo
-    A_hi, B_hi = _cf_ratios(np.clip(u, SWITCH, _U_MAX))
-    A = np.where(small, A_lo, A_hi)
-    B = np.where(small, B_lo, B_hi)
-    return _combine(m, s, v, t, t > 0, phi, A, B, np.where)
+    _, A_hi, B_hi = _cf_ratios(np.clip(u, SWITCH, _U_MAX))
+    P = phi * np.where(small, A_lo, A_hi)
+    S = phi * np.where(small, B_lo, B_hi)
+    return _combine(m, s, v, t, t > 0, P, S, np.where)
 
 
 def relu_moments_sym(mean: ca.SX | ca.MX, var: ca.SX | ca.MX) -> tuple[ca.SX, ca.SX]:
-    """Symbolic :func:`relu_moments` (elementwise, differentiable, for ``var > 0``).
+    """Symbolic :func:`relu_moments` (elementwise, differentiable, for ``var > 0``): the
+    first two outputs of :func:`relu_moments_with_derivatives_sym`."""
+    mean_r, var_r, *_ = relu_moments_with_derivatives_sym(mean, var)
+    return mean_r, var_r
 
-    Both branches are evaluated at clamped arguments so that neither produces
-    NaN or inf, which keeps reverse-mode derivatives finite.
+
+def relu_moments_with_derivatives_sym(mean: ca.SX | ca.MX, var: ca.SX | ca.MX) -> tuple:
+    """``(E, V, dE/dm, dE/dv, dV/dm, dV/dv)``: the symbolic mean ``E`` and variance ``V``
+    of ``max(0, a)``, ``a ~ N(m, v)`` (:func:`relu_moments`), and their derivatives.
+
+    For ``u = |t| < SWITCH`` the tail moments come from ``Q = (1 − erf(u/√2)) / 2`` as
+    ``P = φ − u Q`` and ``S = Q − u P`` (the same values as ``φ A`` and ``φ B``, without
+    the ``exp(u²/2)`` of ``R``); beyond, from the continued fraction, with ``Q = φ R``.
+    Both branches are evaluated at clamped arguments so that neither produces NaN or
+    inf, which keeps reverse-mode derivatives finite.
+
+    With ``t = m / s`` Stein's lemma gives ``dE/dm = Φ(t)``, ``dE/dv = φ(t) / (2 s)``,
+    ``d E[max(0, a)²]/dm = 2 E`` and ``d E[max(0, a)²]/dv = Φ(t)``, hence
+    ``dV/dm = 2 E (1 − Φ(t))`` and ``dV/dv = Φ(t) − E φ(t) / s``: exact, and far
+    cheaper than differentiating the moments' careful expression. ``Φ`` is built from
+    the same ``Q`` (accurate in absolute terms, which is what a derivative needs), so
+    the moments and their derivatives share one ``sqrt``, ``exp`` and ``erf`` per unit.
     """
     s = ca.sqrt(var)
     t = mean / s
@@ -123,32 +139,13 @@ def relu_moments_sym(mean: ca.SX | ca.MX, var: ca.SX | ca.MX) -> tuple[ca.SX, ca
     u_phi = ca.fmin(u, _U_MAX)
     phi = ca.exp(-0.5 * u_phi * u_phi) / _SQRT_2PI
     u_lo = ca.if_else(small, u, SWITCH)
-    R_lo = 0.5 * (1.0 - ca.erf(u_lo / _SQRT2)) * _SQRT_2PI * ca.exp(0.5 * u_lo * u_lo)
-    A_lo = 1.0 - u_lo * R_lo
-    B_lo = R_lo - u_lo * A_lo
-    A_hi, B_hi = _cf_ratios(ca.fmin(ca.if_else(small, SWITCH, u), _U_MAX), SYMBOLIC_CF_DEPTH)
-    A = ca.if_else(small, A_lo, A_hi)
-    B = ca.if_else(small, B_lo, B_hi)
-    return _combine(mean, s, var, t, pos, phi, A, B, ca.if_else)
-
-
-def relu_moment_derivatives_sym(
-    mean: ca.SX, var: ca.SX, relu_mean: ca.SX
-) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """``(dE/dm, dE/dv, dV/dm, dV/dv)`` of :func:`relu_moments_sym` (``E``, ``V``: the
-    mean and variance of ``max(0, a)``, ``a ~ N(m, v)``), given ``relu_mean`` = E.
-
-    With ``t = m / s`` Stein's lemma gives ``dE/dm = Φ(t)``, ``dE/dv = φ(t) / (2 s)``,
-    ``d E[max(0, a)²]/dm = 2 E`` and ``d E[max(0, a)²]/dv = Φ(t)``, hence
-    ``dV/dm = 2 E (1 − Φ(t))`` and ``dV/dv = Φ(t) − E φ(t) / s``: exact, and far
-    cheaper than differentiating the moments' careful expression (its continued
-    fraction). ``Φ`` from ``erf`` is accurate in absolute terms, which is what a
-    derivative needs.
-    """
-    s = ca.sqrt(var)
-    t = mean / s
-    half = 0.5 * ca.erf(t / _SQRT2)
-    cdf, tail = 0.5 + half, 0.5 - half
-    t_phi = ca.fmin(ca.fabs(t), _U_MAX)
-    phi = ca.exp(-0.5 * t_phi * t_phi) / _SQRT_2PI
-    return cdf, phi / (2.0 * s), 2.0 * relu_mean * tail, cdf - relu_mean * phi / s
+    Q_lo = 0.5 * (1.0 - ca.erf(u_lo / _SQRT2))
+    P_lo = phi - u_lo * Q_lo
+    S_lo = Q_lo - u_lo * P_lo
+    R_hi, A_hi, B_hi = _cf_ratios(ca.fmin(ca.if_else(small, SWITCH, u), _U_MAX), SYMBOLIC_CF_DEPTH)
+    P = ca.if_else(small, P_lo, phi * A_hi)
+    S = ca.if_else(small, S_lo, phi * B_hi)
+    Q = ca.if_else(small, Q_lo, phi * R_hi)  # P(a' > |m|) for a' ~ N(0, v)
+    E, V = _combine(mean, s, var, t, pos, P, S, ca.if_else)
+    cdf = ca.if_else(pos, 1.0 - Q, Q)  # Φ(t)
+    return E, V, cdf, phi / (2.0 * s), 2.0 * E * (1.0 - cdf), cdf - E * phi / s
