@@ -309,6 +309,22 @@ def test_a_retry_makes_the_next_calls_start_damped_until_reset():
         assert not never.stats()["damped_start"] and never.stats()["proximal_retries"] == 1
 
 
+def test_a_cold_first_call_solves_its_first_qp_with_the_backup():
+    """Without multipliers to start from, the first QP goes to the backup (PIQP), the
+    next ones to qrqp warm-started from it; the solution is IPOPT's either way."""
+    _, nlp, lay, args = _problem(nonlinear=True)
+    rti = RTISolver(nlp, lay, max_iterations=20, tol=1e-10, step_tol=1e-10)
+    sol = rti(**args)
+    st = rti.stats()
+    assert st["cold_start_on_backup"] and st["success"]
+    np.testing.assert_allclose(sol["x"], _oracle(nlp, args)["x"], atol=1e-5)
+    rti(**args, lam_x0=sol["lam_x"], lam_g0=sol["lam_g"])
+    assert not rti.stats()["cold_start_on_backup"]
+    alone = RTISolver(nlp, lay, backup_qp=None)
+    alone(**args)
+    assert not alone.stats()["cold_start_on_backup"]
+
+
 def test_mpc_reset_resets_the_rti_damping_memory():
     """A new closed loop (``MPC.reset``) starts undamped whatever the last one did, so
     that a realization's result does not depend on the loops run before it."""
@@ -331,7 +347,8 @@ def test_qrqp_backed_by_a_plugin_is_capped_and_the_cap_can_be_overridden():
     assert "max_iter" not in RTISolver(nlp, lay, backup_qp=None).qp_options
     one = RTISolver(nlp, lay, qp_options={"max_iter": 1})
     assert one.qp_options["max_iter"] == 1
-    sol = one(**args)  # one active-set iteration is too few: PIQP re-solves
+    zeros = dict(lam_x0=np.zeros(lay.n_w), lam_g0=np.zeros(lay.n_g))  # not cold: qrqp first
+    sol = one(**args, **zeros)  # one active-set iteration is too few: PIQP re-solves
     assert one.stats()["success"] and one.stats()["backup_qp_solves"] >= 1
     np.testing.assert_allclose(sol["x"], _oracle(nlp, args)["x"], atol=1e-6)
 

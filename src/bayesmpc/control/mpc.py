@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bayesmpc.control.coarse import StagewiseTerms, segments
+from bayesmpc.control.compile import BufferedFunction
 from bayesmpc.control.ocp import TrackingOCP, transcribe
 from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
@@ -220,6 +221,8 @@ class MPC:
         self._ubg = np.zeros(self.layout.n_g)
         self.stats = StepStats()
         self._terms_fn = self._build_plan_terms()
+        # each stage model of the first guess's rollout, called on NumPy arrays
+        self._guess_steps: dict[int, BufferedFunction] = {}
         idx = vech_indices(ocp.nx)
         self._vech_diag = np.array([idx.index((i, i)) for i in range(ocp.nx)], dtype=int)
         self._vech_soft = self._vech_diag[list(ocp.soft_states)]
@@ -621,8 +624,11 @@ class MPC:
         x = self._first_x
         u = np.clip(self.u_prev, ocp.u_lb, ocp.u_ub)
         states = [x]
+        steps = self._guess_steps
         for k, m in enumerate(ocp.steps):
-            nxt = np.asarray(ocp.stage_models(int(m))[0](states[-1], u, stage_p[k])).ravel()
+            if m not in steps:
+                steps[m] = BufferedFunction(ocp.stage_models(int(m))[0])
+            nxt = steps[m](states[-1], u, stage_p[k])[0].ravel()
             states.append(np.clip(nxt, ocp.x_lb, ocp.x_ub) if np.all(np.isfinite(nxt)) else x)
         w0[lay.x.ravel()] = (np.array(states) / ocp.x_scale).ravel()
         w0[lay.u.ravel()] = np.tile(u / ocp.u_scale, ocp.horizon)

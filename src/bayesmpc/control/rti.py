@@ -51,12 +51,13 @@ from the last plan's active set, backed by :data:`DEFAULT_BACKUP_QP`. On the cas
 QPs (131 variables) it takes about 0.2 ms where PIQP takes about 0.9 ms; alone it fails
 on a few QPs per loop, which the backup re-solves (README, ``rti_runs.json``)."""
 
-QRQP_BACKED_MAX_ITER = 50
+QRQP_BACKED_MAX_ITER = 25
 """qrqp's active-set iteration limit when a backup plugin re-solves its failures (its own
-default is 1000). An iteration costs about 0.05–0.1 ms on the case study's QPs, so a QP
+default is 1000). An iteration costs about 0.05 ms on the case study's QPs, so a QP
 that needs more than this (up to 34 ms seen, against PIQP's ~1 ms) is cheaper to
 hand to the backup: the limit bounds the time of a QP, which the step's worst case
-depends on. A ``max_iter`` in ``qp_options`` overrides it."""
+depends on (at 50 a capped QP cost 3 ms before its backup solve). A ``max_iter`` in
+``qp_options`` overrides it."""
 
 DEFAULT_BACKUP_QP = "piqp"
 """The backup QP plugin of the RTI (``backup_qp="auto"``): PIQP, a sparse proximal
@@ -601,8 +602,14 @@ class RTISolver:
         D1, lx, la, viol1, f1, res = self._out
         success, status, n_iter, viol, worst = True, "", 0, np.inf, 0.0
         retries = backups = 0
+        # without multipliers to start from (a loop's first call), the first QP goes to
+        # the backup: an interior point needs no active set, which an active-set
+        # plugin would otherwise build up from nothing (4 ms against 1 on the case study)
+        cold = lam_x0 is None and lam_g0 is None and self._eval_backup is not None
+        evaluate = self._eval_backup if cold else self._eval
         while n_iter < self.max_iterations:
-            self._eval()
+            evaluate()
+            evaluate = self._eval
             n_iter += 1
             kkt = float(res[0])
             if self._eval_backup is not None and not self._qp_solved(kkt, D1):
@@ -645,6 +652,7 @@ class RTISolver:
             "proximal_retries": retries,
             "damped_start": damped_start,
             "backup_qp_solves": backups,
+            "cold_start_on_backup": cold,
             "t_wall_total": time.perf_counter() - tic,
         }
         if self._identity:
