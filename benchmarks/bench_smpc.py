@@ -123,6 +123,37 @@ def _profile_step(controller, name, wwtp, cl) -> dict[str, float]:
     return out
 
 
+class _Tally:
+    """One controller on one solver, its make_step counted: CPU time, fallbacks (and
+    why), iterations; and per closed loop its step times, cost and failures."""
+
+    def __init__(self, controller, build_s: float) -> None:
+        self.controller, self.build_s = controller, build_s
+        self.cpu: list[float] = []
+        self.fallbacks: list[bool] = []
+        self.iters: list[int] = []
+        self.reasons: dict[str, int] = {}
+        self.ms: list[np.ndarray] = []
+        self.costs: list[float] = []
+        self.ratios: list[float] = []
+        self.failures = self.violations = 0
+        self._step = controller.make_step
+        controller.make_step = self._counted
+
+    def _counted(self, x, p, t=0.0):
+        c = self.controller
+        tic = time.process_time()
+        u = self._step(x, p, t)
+        self.cpu.append(time.process_time() - tic)
+        self.fallbacks.append(c.stats.solver_fallback)
+        self.iters.append(c.stats.iterations)
+        if c.stats.solver_fallback:
+            reason = str(c._solver.stats().get("primary_status", ""))
+            reason = reason.split(" (")[0].rstrip("0123456789.e-+ ")
+            self.reasons[reason] = self.reasons.get(reason, 0) + 1
+        return u
+
+
 def rti_suite(
     run: Path,
     days: float,
@@ -131,78 +162,55 @@ def rti_suite(
     out: Path | None = None,
     profile: bool = True,
 ) -> None:
-    """IPOPT against the real-time iteration (see the module doc); writes rti.json."""
+    """IPOPT against the real-time iteration (see the module doc); writes rti.json.
+
+    The closed loops are interleaved: realization r runs on every solver before r + 1,
+    so that a slow phase of a shared machine falls on all solvers alike.
+    """
     wwtp = WWTPSettings()
     models = load_models(run)
+    cl = ClosedLoopSettings(days=days)
     rows = []
     profiles = {}
     for name in ("smpc-gp", "smpc-bnn"):
-        ref_cost: dict[int, float] = {}
+        tallies: dict[str, _Tally] = {}
         for solver in solvers:
-            cl = ClosedLoopSettings(days=days)
-            mpc = case_mpc(name=solver)
             tic = time.perf_counter()
-            controller = build_controller(name, models, wwtp, mpc, cl)
-            build_s = time.perf_counter() - tic
-            fallbacks: list[bool] = []
-            iters: list[int] = []
-            reasons: dict[str, int] = {}
-            cpu: list[float] = []
-            step = controller.make_step
-
-            def counted(
-                x,
-                p,
-                t=0.0,
-                step=step,
-                controller=controller,
-                fb=fallbacks,
-                it=iters,
-                why=reasons,
-                cpu=cpu,
-            ):
-                tic = time.process_time()
-                u = step(x, p, t)
-                cpu.append(time.process_time() - tic)
-                fb.append(controller.stats.solver_fallback)
-                it.append(controller.stats.iterations)
-                if controller.stats.solver_fallback:
-                    reason = str(controller._solver.stats().get("primary_status", ""))
-                    reason = reason.split(" (")[0].rstrip("0123456789.e-+ ")
-                    why[reason] = why.get(reason, 0) + 1
-                return u
-
-            controller.make_step = counted
-            ms, costs, ratios, failures, violations = [], [], [], 0, 0
-            for r in range(runs):
-                traj, s = run_episode(controller, name, wwtp, cl, seed=0, run=r)
-                ms.append(traj.solve_time_s * 1e3)
-                costs.append(s["cost"])
+            controller = build_controller(name, models, wwtp, case_mpc(name=solver), cl)
+            tallies[solver] = _Tally(controller, time.perf_counter() - tic)
+        for r in range(runs):
+            ref_cost = None
+            for solver, tally in tallies.items():
+                traj, s = run_episode(tally.controller, name, wwtp, cl, seed=0, run=r)
+                tally.ms.append(traj.solve_time_s * 1e3)
+                tally.costs.append(s["cost"])
                 if solver == "ipopt":
-                    ref_cost[r] = s["cost"]
-                if r in ref_cost:
-                    ratios.append(s["cost"] / ref_cost[r])
-                failures += s["failures"]
-                violations += s["violations"]
-            ms_all = np.concatenate(ms)
+                    ref_cost = s["cost"]
+                if ref_cost is not None:
+                    tally.ratios.append(s["cost"] / ref_cost)
+                tally.failures += s["failures"]
+                tally.violations += s["violations"]
+        for solver, tally in tallies.items():
+            ms_all = np.concatenate(tally.ms)
+            ratios = tally.ratios
             row = {
                 "controller": name,
                 "solver": solver,
-                "jit": mpc.solver.jit,
+                "jit": MPC_SETTINGS.solver.jit,
                 "runs": runs,
                 "steps": int(ms_all.size),
-                "build_s": build_s,
+                "build_s": tally.build_s,
                 **_percentiles(ms_all),
-                **{f"cpu_{k}": v for k, v in _percentiles(np.array(cpu) * 1e3).items()},
-                "failures": failures,
-                "fallbacks": int(np.sum(fallbacks)),
+                **{f"cpu_{k}": v for k, v in _percentiles(np.array(tally.cpu) * 1e3).items()},
+                "failures": tally.failures,
+                "fallbacks": int(np.sum(tally.fallbacks)),
                 "fallbacks_after_first_step": int(
-                    sum(np.sum(f[1:]) for f in np.array_split(np.array(fallbacks), runs))
+                    sum(np.sum(f[1:]) for f in np.array_split(np.array(tally.fallbacks), runs))
                 ),
-                "fallback_reasons": reasons,
-                "iterations_mean": float(np.mean(iters)),
-                "violations": violations,
-                "cost_run0": costs[0],
+                "fallback_reasons": tally.reasons,
+                "iterations_mean": float(np.mean(tally.iters)),
+                "violations": tally.violations,
+                "cost_run0": tally.costs[0],
                 "cost_ratio_vs_ipopt_mean": float(np.mean(ratios)) if ratios else None,
                 "cost_ratio_vs_ipopt_max": float(np.max(ratios)) if ratios else None,
             }
@@ -210,16 +218,20 @@ def rti_suite(
             print(
                 f"{name:9s} {solver:12s} median {row['median_step_ms']:6.2f} p90 "
                 f"{row['p90_step_ms']:6.2f} p99 {row['p99_step_ms']:6.2f} ms (CPU median "
-                f"{row['cpu_median_step_ms']:6.2f} p99 {row['cpu_p99_step_ms']:6.2f}) fails {failures} "
-                f"fallbacks {row['fallbacks']} (after step 0: "
+                f"{row['cpu_median_step_ms']:6.2f} p99 {row['cpu_p99_step_ms']:6.2f}) fails "
+                f"{tally.failures} fallbacks {row['fallbacks']} (after step 0: "
                 f"{row['fallbacks_after_first_step']}) cost ratio "
                 f"{row['cost_ratio_vs_ipopt_mean'] or float('nan'):.5f} (max "
-                f"{row['cost_ratio_vs_ipopt_max'] or float('nan'):.5f}) build {build_s:4.1f} s",
+                f"{row['cost_ratio_vs_ipopt_max'] or float('nan'):.5f}) build "
+                f"{tally.build_s:4.1f} s",
                 flush=True,
             )
             if profile and (solver in ("ipopt", "rti") or solver in solvers[1:2]) and runs == 1:
                 profiles[f"{name}/{solver}"] = _profile_step(
-                    build_controller(name, models, wwtp, mpc, cl), name, wwtp, cl
+                    build_controller(name, models, wwtp, case_mpc(name=solver), cl),
+                    name,
+                    wwtp,
+                    cl,
                 )
                 print(
                     "  profile (ms per step):",
@@ -233,6 +245,7 @@ def rti_suite(
             "days": days,
             "horizon": MPC_SETTINGS.horizon,
             "runs": runs,
+            "interleaved": True,
             "load_average_1min_at_end": os.getloadavg()[0],
             "rows": rows,
             "profile": profiles,

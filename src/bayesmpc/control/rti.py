@@ -36,11 +36,14 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
 import numpy as np
+
+from bayesmpc.control.qp_space import qp_space, stage_structure
+
+__all__ = ["RTISolver", "stage_structure"]  # stage_structure: HPIPM's ordering, re-exported
 
 QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "piqp", "qpoases", "proxqp", "highs")
 """QP plugins the real-time iteration can use (all shipped with CasADi)."""
@@ -103,106 +106,6 @@ with both bounds infinite (the band before it starts). HPIPM gets the same throu
 its own ``inf`` option."""
 
 
-@dataclass(frozen=True)
-class StageStructure:
-    """A stage-wise reordering of an OCP's QP, as HPIPM needs it.
-
-    The QP variables are ``v = [w; extra]`` permuted by ``var_order``; ``extra`` are
-    copies of entries ``copy_of`` of ``w`` (the terminal slacks and the earlier
-    stage's variables of cross-stage Hessian couplings), tied by the equality rows
-    ``w[copy_of] − extra = 0`` appended after the NLP's constraints. ``con_order``
-    permutes ``[g; those rows]``. ``nx, nu, ng`` are HPIPM's per-stage dimensions.
-    """
-
-    var_order: np.ndarray
-    con_order: np.ndarray
-    copy_of: np.ndarray
-    coupling: dict[int, int]  # w index (earlier stage) -> extra index of its copy
-    N: int
-    nx: list[int]
-    nu: list[int]
-    ng: list[int]
-
-
-def _stage_blocks(layout) -> tuple[np.ndarray, np.ndarray]:
-    """Stage and role (0 = state, 1 = control) of every NLP variable."""
-    N = layout.u.shape[0]
-    stage = np.full(layout.n_w, -1)
-    role = np.full(layout.n_w, -1)
-    for k in range(N + 1):
-        for idx in (layout.x[k], layout.sigma[k]):
-            stage[idx], role[idx] = k, 0
-        if k < N:
-            stage[layout.u[k]], role[layout.u[k]] = k, 1
-            stage[layout.s[k]], role[layout.s[k]] = k, 1
-        else:
-            stage[layout.s[k]], role[layout.s[k]] = k, 0
-    if np.any(stage < 0):
-        raise ValueError("the layout does not assign every NLP variable to a stage")
-    return stage, role
-
-
-def stage_structure(layout, hessian_sparsity: ca.Sparsity) -> StageStructure:
-    """HPIPM's stage-wise ordering of the QP of a transcribed OCP (see the module doc)."""
-    N = layout.u.shape[0]
-    n_w, n_g = layout.n_w, layout.n_g
-    stage, role = _stage_blocks(layout)
-    ns = layout.s.shape[1]
-    # Hessian couplings across stages: i in stage k, j in stage k - 1
-    rows, cols = hessian_sparsity.get_triplet()
-    coupled = set()
-    for i, j in zip(rows, cols, strict=True):
-        si, sj = stage[i], stage[j]
-        if si == sj:
-            continue
-        if abs(si - sj) != 1:
-            raise ValueError(
-                f"the Hessian couples stages {sj} and {si}: HPIPM needs consecutive stages"
-            )
-        coupled.add(j if sj < si else i)
-    coupled_sorted = sorted(coupled, key=lambda j: (stage[j], j))
-    # extras: terminal-slack copies (controls of stage N-1), coupling copies (states)
-    copy_of = [int(i) for i in layout.s[N]] + coupled_sorted
-    n_extra = len(copy_of)
-    coupling = {j: ns + m for m, j in enumerate(coupled_sorted)}
-    # the terminal slack is the state; its copy the control that feeds it
-    term_copy = {int(i): m for m, i in enumerate(layout.s[N])}
-    var_order, con_order = [], []
-    nx, nu, ng = [], [], []
-    n_rows_extra = n_g + np.arange(n_extra)
-    for k in range(N + 1):
-        states = [i for i in range(n_w) if stage[i] == k and role[i] == 0]
-        states += [n_w + coupling[j] for j in coupled_sorted if stage[j] == k - 1]
-        controls = [i for i in range(n_w) if stage[i] == k and role[i] == 1]
-        if k == N - 1:
-            controls += [n_w + m for m in term_copy.values()]
-        var_order += states + controls
-        nx.append(len(states))
-        nu.append(len(controls))  # HPIPM's interface wants N + 1 entries, the last 0
-        if k < N:
-            gap = list(layout.g_dyn[k])
-            if k == N - 1:
-                gap += [int(n_rows_extra[m]) for m in term_copy.values()]
-            gap += [int(n_rows_extra[coupling[j]]) for j in coupled_sorted if stage[j] == k]
-            con_order += gap
-        con = [*layout.g_soft_lo[k], *layout.g_soft_hi[k]]
-        con_order += [int(r) for r in con]
-        ng.append(len(con))
-    # a terminal-slack row reads w[s_N] - extra = 0: the state is w[s_N] (stage N),
-    # the control is the extra (stage N-1). Rows for copies read w[j] - extra = 0 with
-    # w[j] in stage k and the extra a state of stage k + 1.
-    return StageStructure(
-        var_order=np.array(var_order, dtype=int),
-        con_order=np.array(con_order, dtype=int),
-        copy_of=np.array(copy_of, dtype=int),
-        coupling=coupling,
-        N=N,
-        nx=nx,
-        nu=nu,
-        ng=ng,
-    )
-
-
 ACTIVE_SET_SOLVERS = ("qrqp", "qpoases", "daqp")
 """QP plugins that read the warm-start multipliers as a guess of the active set."""
 
@@ -241,6 +144,36 @@ def _conic(
         return ca.conic(name, plugin, sparsity, opts)
     except RuntimeError as exc:
         raise ValueError(f"QP solver {plugin!r} rejected the problem: {exc}") from exc
+
+
+def _qp_kkt_residual(sparsity: dict[str, ca.Sparsity]) -> ca.Function:
+    """The QP's own optimality residual, the RTI's plugin-independent success test:
+    ``(Δ, λ_x, λ_a, g, A, H, lba, uba, lbx, ubx) -> max`` of the scaled stationarity,
+    primal infeasibility and complementarity of ``(Δ, λ)`` for the QP
+    ``min ½ Δᵀ H Δ + gᵀ Δ`` s.t. ``lba ≤ A Δ ≤ uba``, ``lbx ≤ Δ ≤ ubx``."""
+    n_a, n_v = sparsity["a"].shape
+    dv, lx, la = ca.SX.sym("dv", n_v), ca.SX.sym("lx", n_v), ca.SX.sym("la", n_a)
+    gr, Jm = ca.SX.sym("grad", n_v), ca.SX.sym("J", sparsity["a"])
+    Hm = ca.SX.sym("H", sparsity["h"])
+    bl, bu = ca.SX.sym("lba", n_a), ca.SX.sym("uba", n_a)
+    xl, xu = ca.SX.sym("lbd", n_v), ca.SX.sym("ubd", n_v)
+    Jdv = Jm @ dv
+    stat = ca.mmax(ca.fabs(Hm @ dv + gr + Jm.T @ la + lx)) / (1 + ca.mmax(ca.fabs(gr)))
+    prim = ca.mmax(ca.vertcat(ca.fmax(bl - Jdv, Jdv - bu), ca.fmax(xl - dv, dv - xu), 0))
+    big = 1e8  # inactive infinite bounds: a multiplier there is an error, not NaN
+
+    def comp(lam, r, lo, hi):
+        return ca.fmax(
+            ca.fmax(lam, 0) * ca.fmin(hi - r, big), -ca.fmin(lam, 0) * ca.fmin(r - lo, big)
+        )
+
+    cmp = ca.mmax(ca.vertcat(comp(la, Jdv, bl, bu), comp(lx, dv, xl, xu), 0))
+    cmp = cmp / (1 + ca.mmax(ca.fabs(ca.vertcat(la, lx, 0))))
+    return ca.Function(
+        "qp_kkt",
+        [dv, lx, la, gr, Jm, Hm, bl, bu, xl, xu],
+        [ca.fmax(ca.fmax(stat, prim), cmp)],
+    ).expand()
 
 
 class RTISolver:
@@ -349,7 +282,7 @@ class RTISolver:
             backup_qp = None
         if qp_solver == "hpipm" and layout is None:
             raise ValueError("the hpipm QP solver needs the OCP layout (stage structure)")
-        w, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+        w, p, g = nlp["x"], nlp["p"], nlp["g"]
         if not isinstance(w, ca.SX):
             raise TypeError("RTISolver needs an SX NLP (as built by transcribe)")
         self.qp_solver, self.iterations = qp_solver, iterations
@@ -367,74 +300,18 @@ class RTISolver:
         self.n_w, self.n_g, self.n_p = w.numel(), g.numel(), p.numel()
         from bayesmpc.control.compile import maybe_jit
 
-        H = ca.hessian(f, w)[0]  # Gauss–Newton: objective only
-        self.hessian_constant = not (ca.depends_on(H, w) or ca.depends_on(H, p))
-        structured = qp_solver == "hpipm"
-        if structured:
-            st = stage_structure(layout, H.sparsity())
-            copy_of, var_order, con_order = st.copy_of, st.var_order, st.con_order
-            coupling = st.coupling
-            n_term = layout.s.shape[1]
-        else:
-            n_term = 0
-            st = None
-            copy_of = np.zeros(0, dtype=int)
-            var_order, con_order = np.arange(self.n_w), np.arange(self.n_g)
-            coupling = {}
-        n_e = copy_of.size
-        n_v = self.n_w + n_e
-        # v = [w; extra][var_order]; pos[i] = position of [w; extra]_i in v
-        pos = np.empty(n_v, dtype=int)
-        pos[var_order] = np.arange(n_v)
-        self._pos_w = pos[: self.n_w]
-        self._con_order = con_order
-        self._src = np.concatenate([np.arange(self.n_w), copy_of])[var_order]
-        self._is_copy = var_order >= self.n_w
-        self._has_copies = bool(np.any(self._is_copy))
-        # rows of the extras: w[copy_of] - extra = 0
-        self._g_pos = np.empty(self.n_g + n_e, dtype=int)
-        self._g_pos[con_order] = np.arange(self.n_g + n_e)
-        self._g_pos_g = self._g_pos[: self.n_g]
-
-        # the QP in v-space, as SX functions of (v̄, p); without a reordering (every
-        # plugin but HPIPM) v is w itself and nothing is substituted, which saves most of
-        # the build time of a large NLP (an exact GP inlined in every stage)
-        reordered = bool(n_e) or not np.array_equal(var_order, np.arange(self.n_w))
-        reordered = reordered or not np.array_equal(con_order, np.arange(self.n_g))
-        self._identity = not reordered  # QP and NLP orders agree: slices, no index arrays
-        if not reordered:
-            V, g_all, grad_v, Hv = w, g, ca.gradient(f, w), H
-        else:
-            V = ca.SX.sym("v", n_v)
-            wv = V[self._pos_w.tolist()]
-            gv = ca.substitute(g, w, wv)
-            extra_v = V[pos[self.n_w :].tolist()] if n_e else ca.SX(0, 1)
-            # w[j] - copy for coupling copies (the copy is the next stage's state), and
-            # copy - w[s_N] for the terminal slack (w[s_N] is the next stage's state)
-            sign = ca.DM(np.where(np.arange(n_e) < n_term, -1.0, 1.0))
-            rows_extra = sign * (wv[copy_of.tolist()] - extra_v) if n_e else ca.SX(0, 1)
-            g_all = ca.vertcat(gv, rows_extra)[con_order.tolist()]
-            grad_w = ca.gradient(f, w)
-            grad_v = ca.SX.zeros(n_v)
-            grad_v[self._pos_w.tolist()] = ca.substitute(grad_w, w, wv)
-            # Hessian in v-space: couplings moved onto the copies of the earlier stage
-            Hv = ca.SX(n_v, n_v)
-            Hs = ca.substitute(H, w, wv)
-            r_idx, c_idx = H.sparsity().get_triplet()
-            stage = _stage_blocks(layout)[0] if structured else None
-            for nz, (i, j) in enumerate(zip(r_idx, c_idx, strict=True)):
-                a, b = int(i), int(j)
-                if stage is not None and stage[a] != stage[b]:
-                    if stage[a] < stage[b]:
-                        a = self.n_w + coupling[a]
-                    else:
-                        b = self.n_w + coupling[b]
-                Hv[int(pos[a]), int(pos[b])] = Hs.nz[nz]
-        J = ca.jacobian(g_all, V)
+        space = qp_space(nlp, layout, structured=qp_solver == "hpipm")
+        self.structure, self.hessian_constant = space.structure, space.hessian_constant
+        self._identity = space.identity  # QP and NLP orders agree: slices, no index arrays
+        self._pos_w, self._src, self._g_pos_g = space.pos_w, space.src, space.g_pos_g
+        self._is_copy = space.is_copy
+        self._has_copies = bool(np.any(space.is_copy))
+        V, P, n_v, n_a = space.V, space.P, space.n_v, space.n_a
+        J = space.J
         # the Hessian's pattern includes the diagonal for the proximal term ρ I
-        self._qp_sp = {"h": Hv.sparsity() + ca.Sparsity.diag(n_v), "a": J.sparsity()}
-        structure_opts = {"N": st.N, "nx": st.nx, "nu": st.nu, "ng": st.ng} if structured else {}
-        self.structure = st
+        self._qp_sp = {"h": space.H.sparsity() + ca.Sparsity.diag(n_v), "a": J.sparsity()}
+        st = space.structure
+        structure_opts = {"N": st.N, "nx": st.nx, "nu": st.nu, "ng": st.ng} if st else {}
         if qp_solver == "qrqp" and backup_qp is not None:
             qp_options = {"max_iter": QRQP_BACKED_MAX_ITER, **(qp_options or {})}
         self.qp_options = dict(qp_options or {})  # the caller's, with the defaults above
@@ -444,10 +321,8 @@ class RTISolver:
             if backup_qp is None
             else _conic(f"{name}_qp_backup", backup_qp, self._qp_sp, None, {})
         )
-        P = ca.SX.sym("p", self.n_p) if reordered else p
-        Hp = ca.substitute(Hv, p, P) if reordered else Hv
         if self.hessian_constant:
-            H0 = ca.DM(ca.Function("H", [V, P], [Hp])(0, 0))
+            H0 = ca.DM(ca.Function("H", [V, P], [space.H])(0, 0))
             # the QP's objective is scaled to a unit Hessian, so that the QP solvers'
             # absolute tolerances mean the same whatever the cost's units
             hmax = float(np.max(np.abs(H0.nonzeros()), initial=0.0))
@@ -458,12 +333,7 @@ class RTISolver:
             self._H = None
         # one call gives the QP at v̄ (bounds shifted by v̄, scaled gradient, Jacobian),
         # the objective and the constraint violation of v̄ itself
-        if reordered:
-            fv = ca.substitute(f, w, V[self._pos_w.tolist()])
-            g_p, J_p, grad_p, f_p = ca.substitute([g_all, J, grad_v, fv], [p], [P])
-        else:
-            g_p, J_p, grad_p, f_p = g_all, J, grad_v, f
-        n_a = self.n_g + n_e
+        g_p, J_p, grad_p, f_p, Hp = space.g, J, space.grad, space.f, space.H
         LBA, UBA = ca.SX.sym("lbg", n_a), ca.SX.sym("ubg", n_a)
         LBV, UBV = ca.SX.sym("lbx", n_v), ca.SX.sym("ubx", n_v)
         lba, uba, lbd, ubd = LBA - g_p, UBA - g_p, LBV - V, UBV - V
@@ -485,30 +355,7 @@ class RTISolver:
         self._qp_data = maybe_jit(
             ca.Function(f"{name}_qp_data", [C, D], inner(*parts)).expand(), jit
         )
-        # The QP's own optimality residual (plugin-independent success test): scaled
-        # stationarity, primal infeasibility and complementarity of (Δ, λ).
-        dv, lx, la = ca.SX.sym("dv", n_v), ca.SX.sym("lx", n_v), ca.SX.sym("la", n_a)
-        gr, Jm = ca.SX.sym("grad", n_v), ca.SX.sym("J", J.sparsity())
-        Hm = ca.SX.sym("H", self._qp_sp["h"])
-        bl, bu = ca.SX.sym("lba", n_a), ca.SX.sym("uba", n_a)
-        xl, xu = ca.SX.sym("lbd", n_v), ca.SX.sym("ubd", n_v)
-        Jdv = Jm @ dv
-        stat = ca.mmax(ca.fabs(Hm @ dv + gr + Jm.T @ la + lx)) / (1 + ca.mmax(ca.fabs(gr)))
-        prim = ca.mmax(ca.vertcat(ca.fmax(bl - Jdv, Jdv - bu), ca.fmax(xl - dv, dv - xu), 0))
-        big = 1e8  # inactive infinite bounds: a multiplier there is an error, not NaN
-
-        def comp(lam, r, lo, hi):
-            return ca.fmax(
-                ca.fmax(lam, 0) * ca.fmin(hi - r, big), -ca.fmin(lam, 0) * ca.fmin(r - lo, big)
-            )
-
-        cmp = ca.mmax(ca.vertcat(comp(la, Jdv, bl, bu), comp(lx, dv, xl, xu), 0))
-        cmp = cmp / (1 + ca.mmax(ca.fabs(ca.vertcat(la, lx, 0))))
-        kkt = ca.Function(
-            "qp_kkt",
-            [dv, lx, la, gr, Jm, Hm, bl, bu, xl, xu],
-            [ca.fmax(ca.fmax(stat, prim), cmp)],
-        ).expand()
+        kkt = _qp_kkt_residual(self._qp_sp)
         # One RTI iteration as one function: QP data at v̄ + D, the QP, its residual,
         # and the violation and objective of the new iterate (a buffer call: no
         # NumPy/DM conversion per call)
