@@ -224,7 +224,8 @@ class RTISolver:
         After a call that needed a damped retry, this many following calls start with
         the proximal term on (``0``: never): the plans of a hard transient (soft
         constraints active, strongly nonlinear) stay hard for several steps, and each
-        would otherwise spend its first iterations cycling before the retry.
+        would otherwise spend its first iterations cycling before the retry. Kept short:
+        damped plans are less converged (``docs/architecture.md``, "Damping memory").
     backup_qp:
         A second QP plugin (not ``hpipm``) that re-solves a QP whose solution fails the
         KKT test before the call gives up: a fast active-set plugin (qrqp) backed by a
@@ -250,7 +251,7 @@ class RTISolver:
         jit: bool = False,
         name: str = "rti",
         proximal_weight: float = 10.0,
-        damped_calls: int = 10,
+        damped_calls: int = 3,
         backup_qp: str | None = "auto",
     ) -> None:
         if qp_solver not in QP_SOLVERS:
