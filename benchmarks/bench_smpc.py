@@ -72,7 +72,8 @@ def _percentiles(ms: np.ndarray) -> dict[str, float]:
 
 
 class _Timed:
-    """Wraps a callable (and its ``stats``) and records the wall time of each call."""
+    """Wraps a callable and records the wall time of each call; every other attribute
+    (``stats``, ``reset``, …) is the wrapped object's."""
 
     def __init__(self, fn, times: list) -> None:
         self.fn, self.times = fn, times
@@ -83,8 +84,8 @@ class _Timed:
         self.times.append(time.perf_counter() - tic)
         return out
 
-    def stats(self):
-        return self.fn.stats()
+    def __getattr__(self, name: str):
+        return getattr(self.fn, name)
 
 
 def _profile_step(controller, name, wwtp, cl) -> dict[str, float]:
