@@ -6,7 +6,8 @@ import pytest
 
 from bayesmpc.control.mpc import MPC
 from bayesmpc.control.ocp import TrackingOCP, transcribe
-from bayesmpc.control.rti import QP_SOLVERS, RTISolver, stage_structure
+from bayesmpc.control.qp_space import stage_structure
+from bayesmpc.control.rti import QP_SOLVERS, RTISolver
 from bayesmpc.control.solvers import SOLVERS, FallbackSolver, build_solver
 
 FAST_QPS = ("hpipm", "osqp", "piqp", "qpoases", "daqp", "qrqp")

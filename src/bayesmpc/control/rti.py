@@ -24,9 +24,9 @@ qpOASES, ProxQP, HiGHS).
 
 HPIPM needs an OCP-structured QP: variables ``[x_0 u_0 x_1 u_1 … x_N]``, constraints
 ``[gap_0 con_0 gap_1 con_1 … con_N]`` and a Hessian that is block diagonal by stage.
-:func:`stage_structure` derives that from the transcription's :class:`Layout`: slacks
-of stage k < N are controls of stage k; the terminal slack becomes a terminal state
-fed by an extra control of stage N−1; Hessian couplings between consecutive stages
+:func:`~bayesmpc.control.qp_space.stage_structure` derives that from the transcription's
+:class:`Layout`: slacks of stage k < N are controls of stage k; the terminal slack
+becomes a terminal state fed by an extra control of stage N−1; Hessian couplings between consecutive stages
 (the input-rate penalty ‖u_k − u_{k−1}‖²) are moved onto copies of the earlier stage's
 variables carried as states (``ū_k = u_{k−1}``). The QP is equivalent to the one above,
 and its multipliers of the original constraints are those of the NLP.
@@ -41,9 +41,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from bayesmpc.control.qp_space import qp_space, stage_structure
-
-__all__ = ["RTISolver", "stage_structure"]  # stage_structure: HPIPM's ordering, re-exported
+from bayesmpc.control.qp_space import qp_space
 
 QP_SOLVERS = ("hpipm", "qrqp", "osqp", "daqp", "piqp", "qpoases", "proxqp", "highs")
 """QP plugins the real-time iteration can use (all shipped with CasADi)."""
