@@ -134,7 +134,6 @@ class QPSpace:
     grad: ca.SX
     H: ca.SX
     f: ca.SX
-    hessian_sparsity: ca.Sparsity  # of H, before the parameters are substituted
     hessian_constant: bool  # H depends on neither w nor p
     structure: StageStructure | None
     identity: bool
@@ -190,7 +189,6 @@ def qp_space(nlp: dict, layout=None, structured: bool = False) -> QPSpace:
         src=np.concatenate([np.arange(n_w), copy_of])[var_order],
         is_copy=var_order >= n_w,
         g_pos_g=g_pos[:n_g],
-        hessian_sparsity=H.sparsity(),
         hessian_constant=constant,
     )
     if not reordered:
