@@ -306,9 +306,8 @@ class RTISolver:
         self._is_copy = space.is_copy
         self._has_copies = bool(np.any(space.is_copy))
         V, P, n_v, n_a = space.V, space.P, space.n_v, space.n_a
-        J = space.J
         # the Hessian's pattern includes the diagonal for the proximal term ρ I
-        self._qp_sp = {"h": space.H.sparsity() + ca.Sparsity.diag(n_v), "a": J.sparsity()}
+        self._qp_sp = {"h": space.H.sparsity() + ca.Sparsity.diag(n_v), "a": space.J.sparsity()}
         st = space.structure
         structure_opts = {"N": st.N, "nx": st.nx, "nu": st.nu, "ng": st.ng} if st else {}
         if qp_solver == "qrqp" and backup_qp is not None:
@@ -332,17 +331,16 @@ class RTISolver:
             self._H = None
         # one call gives the QP at v̄ (bounds shifted by v̄, scaled gradient, Jacobian),
         # the objective and the constraint violation of v̄ itself
-        g_p, J_p, grad_p, f_p, Hp = space.g, J, space.grad, space.f, space.H
         LBA, UBA = ca.SX.sym("lbg", n_a), ca.SX.sym("ubg", n_a)
         LBV, UBV = ca.SX.sym("lbx", n_v), ca.SX.sym("ubx", n_v)
-        lba, uba, lbd, ubd = LBA - g_p, UBA - g_p, LBV - V, UBV - V
+        lba, uba, lbd, ubd = LBA - space.g, UBA - space.g, LBV - V, UBV - V
         viol = ca.mmax(ca.vertcat(ca.fmax(lba, -uba), ca.fmax(lbd, -ubd), 0))
         if self.bound_limit is not None:  # infinite bounds made finite for this plugin
             lim = self.bound_limit
             lba, uba, lbd, ubd = (ca.fmin(ca.fmax(b, -lim), lim) for b in (lba, uba, lbd, ubd))
-        outs = [lba, uba, lbd, ubd, grad_p * self.objective_scale, J_p, viol, f_p]
+        outs = [lba, uba, lbd, ubd, space.grad * self.objective_scale, space.J, viol, space.f]
         if self._H is None:
-            outs.append(Hp)
+            outs.append(space.H)
         inner = ca.Function("qp_data", [V, P, LBA, UBA, LBV, UBV], outs)
         # The numeric inputs of a call are packed into one vector C = [v̄, p, lbg, ubg,
         # lbx, ubx] (QP order); the iterate is v = v̄ + D, D the sum of the QP steps.
