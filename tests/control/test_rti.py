@@ -129,6 +129,27 @@ def test_adaptive_iterations_stop_at_the_tolerance():
     assert st["constraint_violation"] <= 1e-9
 
 
+def test_step_tol_keeps_iterating_after_a_feasible_but_long_step():
+    """With the violation tests met (tol = max_violation = 1e3), only ``step_tol`` asks
+    for more iterations: a tiny one iterates until the steps are that short, a huge one
+    stops after the first; it is reachable as an MPC solver option."""
+    _, nlp, lay, args = _problem(nonlinear=True)
+    iters = {}
+    for step_tol in (1e-8, 1e8):
+        rti = build_solver(
+            nlp,
+            "rti",
+            layout=lay,
+            options={"tol": 1e3, "max_violation": 1e3, "max_iterations": 30, "step_tol": step_tol},
+        )
+        rti(**args)
+        assert rti.primary.step_tol == step_tol and not rti.stats()["fallback"]
+        iters[step_tol] = rti.stats()["iter_count"]
+    assert iters[1e8] == 1 < iters[1e-8] < 30
+    with pytest.raises(ValueError, match="step_tol must be > 0"):
+        build_solver(nlp, "rti", layout=lay, options={"step_tol": 0.0})
+
+
 def test_hpipm_stage_structure_of_the_transcription():
     _, nlp, lay, _ = _problem(nonlinear=False, horizon=5)
     st = stage_structure(lay, ca.hessian(nlp["f"], nlp["x"])[0].sparsity())

@@ -243,7 +243,7 @@ class RTISolver:
         tol: float = 1e-3,
         max_violation: float = 1e-2,
         qp_tol: float = 1e-6,
-        step_tol: float = 0.1,
+        step_tol: float = 0.3,
         bound_limit: float | str | None = "auto",
         qp_options: dict[str, Any] | None = None,
         jit: bool = False,

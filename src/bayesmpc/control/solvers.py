@@ -33,6 +33,7 @@ RTI_OPTIONS = (
     "tol",
     "max_violation",
     "qp_tol",
+    "step_tol",
     "bound_limit",
     "qp_options",
     "proximal_weight",

@@ -235,11 +235,15 @@ def build_controller(
     wwtp: WWTPSettings,
     mpc: MPCSettings,
     cl: ClosedLoopSettings,
+    *,
+    solver_options: dict[str, Any] | None = None,
 ) -> MPC:
     """Build controller ``name`` once (its NLP is re-solved every step).
 
     The OCP and solver are ``mpc``'s, with the back-off multiplier of ``cl.calibrated``
     where ``name`` is calibrated; the band is the soft (chance) constraint on X.
+    ``solver_options`` are options of the RTI solvers
+    (``bayesmpc.control.solvers.RTI_OPTIONS``; none for IPOPT).
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(CONTROLLERS)}")
@@ -275,6 +279,7 @@ def build_controller(
         np.array(wwtp.u_ref),
         soft_bounds=band_bounds(wwtp),
         disturbance=disturbance,
+        solver_options=solver_options,
     )
 
 
