@@ -52,12 +52,14 @@ from the last plan's active set, backed by :data:`DEFAULT_BACKUP_QP`. On the cas
 QPs (131 variables) it takes about 0.2 ms where PIQP takes about 0.9 ms; alone it fails
 on a few QPs per loop, which the backup re-solves (README, ``rti_runs.json``)."""
 
-QRQP_BACKED_MAX_ITER = 25
+QRQP_BACKED_MAX_ITER = 12
 """qrqp's active-set iteration limit when a backup plugin re-solves its failures (its own
-default is 1000). An iteration costs about 0.05 ms on the case study's QPs, so a QP
-that needs more than this (up to 34 ms seen, against PIQP's ~1 ms) is cheaper to
-hand to the backup: the limit bounds the time of a QP, which the step's worst case
-depends on (at 50 a capped QP cost 3 ms before its backup solve). A ``max_iter`` in
+default is 1000). An iteration costs about 0.05 ms on the case study's QPs, and a few
+warm-started QPs need hundreds, so a QP that needs more than the cap is cheaper to hand
+to the backup; the cap bounds the time of a QP, which the step's worst case depends on.
+On the RTI iterations of 5 loops per controller, replayed with each cap
+(``benchmarks/results/qrqp_cap.json``), 12 against 25 cuts the p99 of an iteration by
+0.4–0.5 ms and its maximum by 0.55–0.6 ms, at a mean within 1 %. A ``max_iter`` in
 ``qp_options`` overrides it."""
 
 DEFAULT_BACKUP_QP = "piqp"
