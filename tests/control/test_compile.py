@@ -75,3 +75,24 @@ def test_buffered_function_equals_the_casadi_call():
         buffered(np.zeros(3), np.zeros(1))
     with pytest.raises(TypeError, match="takes 2 arguments"):
         buffered(X)
+
+
+@needs_cc
+def test_jit_mpc_compiles_the_first_guess_models_and_steps_as_without(tmp_path, monkeypatch):
+    """With ``jit`` the first guess's rollout runs compiled stage models, built with the
+    controller (not in its first step); the first step is the same as without."""
+    from bayesmpc import MPC, TrackingOCP
+
+    monkeypatch.setenv(jit.CACHE_ENV, str(tmp_path))
+    x, u, p = ca.SX.sym("x", 2), ca.SX.sym("u"), ca.SX.sym("p")
+    f = ca.Function("f", [x, u, p], [ca.vertcat(x[0] + 0.1 * x[1], 0.9 * x[1] + 0.1 * ca.sin(u))])
+    ocp = TrackingOCP(step=f, horizon=6, Q=[1.0, 1.0], Qt=[1.0, 1.0], R=[0.1], Rc=[0.0],
+                      x_lb=[-5.0, -5.0], x_ub=[5.0, 5.0], u_lb=[-1.0], u_ub=[1.0],
+                      x_scale=[1.0, 1.0], u_scale=[1.0])  # fmt: skip
+    u0 = {}
+    for compiled in (False, True):
+        mpc = MPC(ocp, 1.0, [1.0, 0.0], [0.0], solver="rti", jit=compiled)
+        (guess_step,) = mpc._guess_steps.values()
+        assert guess_step.function.is_a("External") == compiled
+        u0[compiled] = mpc.make_step(np.array([0.0, 0.5]), np.array([0.0]))
+    np.testing.assert_allclose(u0[True], u0[False], atol=1e-9)

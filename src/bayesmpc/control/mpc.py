@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bayesmpc.control.coarse import StagewiseTerms, segments
-from bayesmpc.control.compile import BufferedFunction
+from bayesmpc.control.compile import BufferedFunction, maybe_jit
 from bayesmpc.control.ocp import TrackingOCP, transcribe
 from bayesmpc.control.propagation import vech_indices
 from bayesmpc.control.solvers import build_solver
@@ -221,8 +221,13 @@ class MPC:
         self._ubg = np.zeros(self.layout.n_g)
         self.stats = StepStats()
         self._terms_fn = self._build_plan_terms()
-        # each stage model of the first guess's rollout, called on NumPy arrays
-        self._guess_steps: dict[int, BufferedFunction] = {}
+        # each stage model of the first guess's rollout, called on NumPy arrays (and
+        # compiled with ``jit``: a learned model's mean in CasADi's virtual machine made
+        # a loop's first step several ms longer)
+        self._guess_steps = {
+            int(m): BufferedFunction(maybe_jit(ocp.stage_models(int(m))[0], jit))
+            for m in np.unique(ocp.steps)
+        }
         idx = vech_indices(ocp.nx)
         self._vech_diag = np.array([idx.index((i, i)) for i in range(ocp.nx)], dtype=int)
         self._vech_soft = self._vech_diag[list(ocp.soft_states)]
@@ -626,9 +631,7 @@ class MPC:
         states = [x]
         steps = self._guess_steps
         for k, m in enumerate(ocp.steps):
-            if m not in steps:
-                steps[m] = BufferedFunction(ocp.stage_models(int(m))[0])
-            nxt = steps[m](states[-1], u, stage_p[k])[0].ravel()
+            nxt = steps[int(m)](states[-1], u, stage_p[k])[0].ravel()
             states.append(np.clip(nxt, ocp.x_lb, ocp.x_ub) if np.all(np.isfinite(nxt)) else x)
         w0[lay.x.ravel()] = (np.array(states) / ocp.x_scale).ravel()
         w0[lay.u.ravel()] = np.tile(u / ocp.u_scale, ocp.horizon)
