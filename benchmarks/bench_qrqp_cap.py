@@ -68,7 +68,7 @@ def replay(solvers: dict[int, RTISolver], inputs: list, repeats: int) -> dict[in
                     buf[:] = value
                 tic = time.perf_counter()
                 s._eval()
-                if not s._qp_solved(float(s._out[5][0]), s._out[0]):
+                if not s._qp_solved(float(s._out[5][0]), s._step_length(s._out[0], s._in[1])):
                     s._eval_backup()
                     backups[c] += rep == 0
                 times[c][rep, i] = time.perf_counter() - tic

@@ -217,6 +217,7 @@ class MPC:
         self._lbx, self._ubx = self._static_variable_bounds()
         x1 = self.layout.x[1]
         self._bounded_x1 = bool(np.any(np.isfinite(self._lbx[x1]) | np.isfinite(self._ubx[x1])))
+        self._quantile_cache: dict[bytes, np.ndarray] = {}
         self._lbg = np.zeros(self.layout.n_g)
         self._ubg = np.zeros(self.layout.n_g)
         self.stats = StepStats()
@@ -528,7 +529,7 @@ class MPC:
             return None
         X = (w0[lay.x[:-1]] * ocp.x_scale).T
         U = (w0[lay.u] * ocp.u_scale).T
-        return tuple(np.array(a) for a in self._terms_fn(X, U, stage_p.T))
+        return tuple(np.asarray(a) for a in self._terms_fn(X, U, stage_p.T))  # fresh arrays
 
     def _soft_std(self, sigma: np.ndarray) -> np.ndarray:
         """Standard deviations (N+1, ns) of the soft states from Σ_0..N (vech rows)."""
@@ -586,7 +587,7 @@ class MPC:
                 lo = np.asarray(lo, float).reshape(ocp.horizon + 1, ocp.ns)
                 hi = np.asarray(hi, float).reshape(ocp.horizon + 1, ocp.ns)
             if std is not None:  # zero-order chance-constraint tightening
-                q = ocp.quantile(np.isfinite(lo) & np.isfinite(hi))
+                q = self._backoff_factors(np.isfinite(lo) & np.isfinite(hi))
                 lo, hi = lo + q * std, hi - q * std
             scale = ocp.x_scale[list(ocp.soft_states)]
             lbg[lay.g_soft_lo] = lo / scale
@@ -594,6 +595,15 @@ class MPC:
             lbg[lay.g_soft_hi] = -np.inf
             ubg[lay.g_soft_hi] = hi / scale
         return lbg, ubg
+
+    def _backoff_factors(self, two_sided: np.ndarray) -> np.ndarray:
+        """``ocp.quantile(two_sided)``, kept per pattern of two-sided edges (a band that
+        starts inside the horizon has one pattern per stage it starts at)."""
+        key = two_sided.tobytes()
+        q = self._quantile_cache.get(key)
+        if q is None:
+            q = self._quantile_cache[key] = self.ocp.quantile(two_sided)
+        return q
 
     @cached_property
     def _shift_w(self) -> Shift:

@@ -457,17 +457,16 @@ class RTISolver:
             evaluate()
             evaluate = self._eval
             n_iter += 1
-            kkt = float(res[0])
-            if self._eval_backup is not None and not self._qp_solved(kkt, D1):
+            kkt, step = float(res[0]), self._step_length(D1, D)
+            if self._eval_backup is not None and not self._qp_solved(kkt, step):
                 self._eval_backup()  # the same QP, by the backup plugin
                 backups += 1
-                kkt = float(res[0])
+                kkt, step = float(res[0]), self._step_length(D1, D)
             worst = max(worst, kkt)
-            if not self._qp_solved(kkt, D1):
+            if not self._qp_solved(kkt, step):
                 success = False
                 status = f"QP not solved (KKT residual {kkt:.3g})"
                 break
-            step = float(np.abs(D1 - D).max()) if D.size else 0.0
             worse = viol1[0] > max(viol, self.tol)  # above tol and above the last iterate's
             if n_iter > 1 and worse and RHO[0] == 0.0 and self.proximal_weight > 0:
                 RHO[0] = self.proximal_weight  # the full step made it worse: retry, damped
@@ -515,9 +514,14 @@ class RTISolver:
         as the first call of a new closed loop should."""
         self._damped_calls_left = 0
 
-    def _qp_solved(self, kkt: float, step: np.ndarray) -> bool:
-        """Whether a QP's solution passes the KKT test (and its step is finite)."""
-        return math.isfinite(kkt) and kkt <= self.qp_tol and bool(np.isfinite(step).all())
+    @staticmethod
+    def _step_length(D1: np.ndarray, D: np.ndarray) -> float:
+        """Max norm of the QP's step (NaN or inf if the step is not finite)."""
+        return float(np.abs(D1 - D).max()) if D.size else 0.0
+
+    def _qp_solved(self, kkt: float, step: float) -> bool:
+        """Whether a QP's solution passes the KKT test and its step (length) is finite."""
+        return math.isfinite(kkt) and kkt <= self.qp_tol and math.isfinite(step)
 
     def _to_v(self, w: np.ndarray) -> np.ndarray:
         """A vector of the NLP's variables in the QP's order (a copy takes its original's
