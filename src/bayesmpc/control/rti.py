@@ -354,10 +354,13 @@ class RTISolver:
         self._qp_data = maybe_jit(
             ca.Function(f"{name}_qp_data", [C, D], inner(*parts)).expand(), jit
         )
+        # the new iterate needs only its violation and objective: no Jacobian
+        merit = ca.Function("merit", [V, P, LBA, UBA, LBV, UBV], [viol, space.f])
+        self._merit = maybe_jit(ca.Function(f"{name}_merit", [C, D], merit(*parts)).expand(), jit)
         kkt = _qp_kkt_residual(self._qp_sp)
         # One RTI iteration as one function: QP data at v̄ + D, the QP, its residual,
-        # and the violation and objective of the new iterate (a buffer call: no
-        # NumPy/DM conversion per call)
+        # and the violation and objective of the new iterate (from the merit function,
+        # without the Jacobian; a buffer call: no NumPy/DM conversion per call)
         Cm, Dm = ca.MX.sym("C", C.numel()), ca.MX.sym("D", n_v)
         LX, LA = ca.MX.sym("lam_x", n_v), ca.MX.sym("lam_a", n_a)
         RHO = ca.MX.sym("rho")
@@ -382,11 +385,11 @@ class RTISolver:
             )
             res = kkt(sol["x"], sol["lam_x"], sol["lam_a"], d[4], d[5], Hq, *d[:4])
             D1 = Dm + sol["x"]
-            d1 = self._qp_data(Cm, D1)
+            viol1, f1 = self._merit(Cm, D1)
             return ca.Function(
                 label,
                 [Cm, Dm, LX, LA, RHO],
-                [D1, sol["lam_x"], sol["lam_a"], d1[6], d1[7], res],
+                [D1, sol["lam_x"], sol["lam_a"], viol1, f1, res],
             )
 
         self._in = [np.zeros(C.numel()), np.zeros(n_v), np.zeros(n_v), np.zeros(n_a), np.zeros(1)]
