@@ -2,23 +2,13 @@
 closed loop is run, no timing asserted)."""
 
 import argparse
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.benchmark_scripts import load_benchmark
 
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load("bench_rti_options")
+bench = load_benchmark("bench_rti_options")
 
 
 def test_a_variant_is_a_label_and_a_json_object_of_options():

@@ -1,26 +1,16 @@
 """benchmarks/bench_vs_hilo.py without HILO-MPC: parsing, statistics, ratios, the record
 and the driver protocol, on fake peer replies and a fake driver (no timing asserted)."""
 
-import importlib.util
 import json
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.benchmark_scripts import load_benchmark
 
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load("bench_vs_hilo")
+bench = load_benchmark("bench_vs_hilo")
 
 
 def fake_reply(n: int, step_s: list[float]) -> dict:
