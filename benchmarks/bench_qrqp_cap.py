@@ -67,11 +67,9 @@ def replay(solvers: dict[int, RTISolver], inputs: list, repeats: int) -> dict[in
                 for buf, value in zip(s._in, inp, strict=True):
                     buf[:] = value
                 tic = time.perf_counter()
-                s._eval()
-                if not s._qp_solved(float(s._out[5][0]), s._step_length(s._out[0], s._in[1])):
-                    s._eval_backup()
-                    backups[c] += rep == 0
+                _, _, backed_up = s._iteration(s._eval)  # as RTISolver.__call__ iterates
                 times[c][rep, i] = time.perf_counter() - tic
+                backups[c] += backed_up and rep == 0
     out = {}
     for c in solvers:
         ms = times[c].min(axis=0) * 1e3

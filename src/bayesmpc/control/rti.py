@@ -448,7 +448,7 @@ class RTISolver:
         if self._has_copies:  # the copies' bound multipliers start at 0
             LX[self._is_copy] = 0.0
         self._to_a(LA, 0.0 if lam_g0 is None else np.asarray(lam_g0, float).ravel() * scale)
-        D1, lx, la, viol1, f1, res = self._out
+        D1, lx, la, viol1, f1, _ = self._out  # the KKT residual: _iteration
         success, status, n_iter, viol, worst = True, "", 0, np.inf, 0.0
         retries = backups = 0
         # without multipliers to start from (a loop's first call), the first QP goes to
@@ -457,14 +457,10 @@ class RTISolver:
         cold = lam_x0 is None and lam_g0 is None and self._eval_backup is not None
         evaluate = self._eval_backup if cold else self._eval
         while n_iter < self.max_iterations:
-            evaluate()
+            kkt, step, backed_up = self._iteration(evaluate)
             evaluate = self._eval
             n_iter += 1
-            kkt, step = float(res[0]), self._step_length(D1, D)
-            if self._eval_backup is not None and not self._qp_solved(kkt, step):
-                self._eval_backup()  # the same QP, by the backup plugin
-                backups += 1
-                kkt, step = float(res[0]), self._step_length(D1, D)
+            backups += backed_up
             worst = max(worst, kkt)
             if not self._qp_solved(kkt, step):
                 success = False
@@ -516,6 +512,18 @@ class RTISolver:
         """Forget the damping memory (``damped_calls``): the next call starts undamped,
         as the first call of a new closed loop should."""
         self._damped_calls_left = 0
+
+    def _iteration(self, evaluate: Any) -> tuple[float, float, bool]:
+        """One compiled iteration on the bound inputs (``evaluate``: the primary's or the
+        backup's); a QP that fails the KKT test is re-solved by the backup plugin.
+        Returns the QP's KKT residual, its step length and whether the backup ran."""
+        evaluate()
+        res, D1, D = self._out[5], self._out[0], self._in[1]
+        kkt, step = float(res[0]), self._step_length(D1, D)
+        if self._eval_backup is None or self._qp_solved(kkt, step):
+            return kkt, step, False
+        self._eval_backup()  # the same QP, by the backup plugin
+        return float(res[0]), self._step_length(D1, D), True
 
     @staticmethod
     def _step_length(D1: np.ndarray, D: np.ndarray) -> float:
